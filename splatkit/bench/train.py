@@ -205,12 +205,12 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
 
 
 def run(args) -> int:
-    from splatkit.change import DetectConfig, _train_views, reference_extent
+    from splatkit.change import DetectConfig, reference_extent, train_views
     from splatkit.datasets.paslcd import load_instance
     from splatkit.gaussians import Gaussians
 
     instance = load_instance(args.instance)
-    views = _train_views(instance.reference)
+    views = train_views(instance.reference)
     stage = "change" if args.change else "reference"
     cfg = replace(DetectConfig().train_config(stage), densify=False, sh_degree_start=3)
     extent = reference_extent(instance)

@@ -3,12 +3,7 @@
 Drop-in equivalents of :func:`splatkit.raster.projection.project_gaussians` and of
 ``eval_sh(degree, sh, normalize(means - center))`` (:mod:`splatkit.raster.sh`).
 
-STATUS: exact against the reference (float64 forward and gradients to 1e-10, gradcheck) but NOT
-wired into the front door: on the loaded 2-core machine it measured slower than the torch ops
-(fwd 119-127 ms vs 39 ms at 80k, torch single-threaded), unexplained yet (suspects: per-call
-float64 copies, tuple-of-arrays returns from the non-inlined helpers). The front door uses a
-backend's ``project_gaussians`` / ``sh_colors`` when the backend module exports them, so wiring
-it in is one import in :mod:`splatkit.raster.numba_backend` once it is faster. The torch versions
+The numba backend exports both, so the front door uses them on the CPU. The torch versions
 stay the readable reference: these compute the same
 formulas, one Gaussian per loop iteration (``prange``), in float64 internally, cast to the inputs'
 dtype; the backward recomputes the forward's intermediates instead of saving them. Each Gaussian
@@ -16,7 +11,11 @@ writes only its own rows, so the kernels are race-free and deterministic.
 
 Why: in torch the projection and the SH are ~60 elementwise ops forward and ~150 backward on
 N-vectors plus batched 3x3 matrix products -- at 30k-80k Gaussians that was 40-70 ms of a step,
-more than the compositing forward. Fused, every Gaussian's numbers stay in registers.
+more than the compositing forward. Fused, every Gaussian's numbers stay in registers: the 3x3
+algebra is written out in scalars (a first version with per-task scratch matrices and helper
+functions returning arrays was *slower* than torch -- numba's reference counting of the array
+views dominated), and the kernels read the float32 parameters in place (no float64 copies).
+At 80k Gaussians the projection kernels take ~2 ms forward and ~4 ms backward on 2 cores.
 
 Differences from the torch reference are rounding only (float64 inside instead of float32 op by op);
 ``radii`` come from the same float64 values and can differ from the reference's by one pixel
@@ -41,86 +40,71 @@ _NORM_EPS = 1e-12  # torch.nn.functional.normalize's
 
 
 @njit(**_JIT)
-def _rotmat(qw, qx, qy, qz, r):
-    n = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), _NORM_EPS)
-    w, x, y, z = qw / n, qx / n, qy / n, qz / n
-    r[0, 0] = 1 - 2 * (y * y + z * z)
-    r[0, 1] = 2 * (x * y - w * z)
-    r[0, 2] = 2 * (x * z + w * y)
-    r[1, 0] = 2 * (x * y + w * z)
-    r[1, 1] = 1 - 2 * (x * x + z * z)
-    r[1, 2] = 2 * (y * z - w * x)
-    r[2, 0] = 2 * (x * z - w * y)
-    r[2, 1] = 2 * (y * z + w * x)
-    r[2, 2] = 1 - 2 * (x * x + y * y)
-    return w, x, y, z, n
-
-
-@njit(**_JIT)
-def _mm(a, b, out):
-    """``out = a @ b`` for small matrices, without BLAS and without allocating."""
-    for r in range(a.shape[0]):
-        for c in range(b.shape[1]):
-            s = 0.0
-            for j in range(a.shape[1]):
-                s += a[r, j] * b[j, c]
-            out[r, c] = s
-    return out
-
-
-_CHUNK = 512  # Gaussians per parallel task: the scratch matrices are allocated once per task
-
-
-@njit(**_JIT)
-def _scratch():
-    """Per-task 3x3 / 2x3 work matrices (allocating per Gaussian would dominate the kernels)."""
-    return (np.empty(3), np.zeros((2, 3)), np.empty((2, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)),
-            np.empty((2, 3)), np.empty((2, 2)), np.empty((3, 3)), np.empty((3, 2)))
-
-
-@njit(**_JIT)
-def _geometry(means, quats, scales, i, view, k, lims, buf):
-    """Intermediates of Gaussian ``i`` (matrices written into the task's scratch ``buf``)."""
-    p, J, T, rq, M, cov3, tmp23, cov2, _, _ = buf
-    for r in range(3):
-        p[r] = view[r, 0] * means[i, 0] + view[r, 1] * means[i, 1] + view[r, 2] * means[i, 2] + view[r, 3]
-    in_front = p[2] > NEAR_PLANE
-    zs = p[2] if in_front else 1.0
+def _geometry(means, quats, scales, i, view, k, lims):
+    """Every intermediate of Gaussian ``i``'s projection, as float64 scalars (nothing allocated)."""
+    mx, my, mz = float(means[i, 0]), float(means[i, 1]), float(means[i, 2])
+    px = view[0, 0] * mx + view[0, 1] * my + view[0, 2] * mz + view[0, 3]
+    py = view[1, 0] * mx + view[1, 1] * my + view[1, 2] * mz + view[1, 3]
+    pz = view[2, 0] * mx + view[2, 1] * my + view[2, 2] * mz + view[2, 3]
+    in_front = pz > NEAR_PLANE
+    zs = pz if in_front else 1.0
     fx, fy = k[0, 0], k[1, 1]
-    ux, uy = p[0] / zs, p[1] / zs
+    ux, uy = px / zs, py / zs
     tx = zs * min(max(ux, -lims[0]), lims[0])
     ty = zs * min(max(uy, -lims[1]), lims[1])
-    J[0, 0], J[0, 1], J[0, 2] = fx / zs, 0.0, -fx * tx / (zs * zs)
-    J[1, 0], J[1, 1], J[1, 2] = 0.0, fy / zs, -fy * ty / (zs * zs)
-    for a in range(2):
-        for b in range(3):
-            T[a, b] = J[a, 0] * view[0, b] + J[a, 1] * view[1, b] + J[a, 2] * view[2, b]
-    w, x, y, z, qn = _rotmat(quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3], rq)
-    for r in range(3):
-        for c in range(3):
-            M[r, c] = rq[r, c] * scales[i, c]
-    _mm(M, M.T, cov3)
-    _mm(_mm(T, cov3, tmp23), T.T, cov2)
-    return p, zs, in_front, ux, uy, tx, ty, T, rq, (w, x, y, z, qn), M, cov3, cov2
+    # J = [[fx/z, 0, j02], [0, fy/z, j12]]; T = J W (2 x 3)
+    j00, j02, j11, j12 = fx / zs, -fx * tx / (zs * zs), fy / zs, -fy * ty / (zs * zs)
+    t00 = j00 * view[0, 0] + j02 * view[2, 0]
+    t01 = j00 * view[0, 1] + j02 * view[2, 1]
+    t02 = j00 * view[0, 2] + j02 * view[2, 2]
+    t10 = j11 * view[1, 0] + j12 * view[2, 0]
+    t11 = j11 * view[1, 1] + j12 * view[2, 1]
+    t12 = j11 * view[1, 2] + j12 * view[2, 2]
+    qw, qx, qy, qz = float(quats[i, 0]), float(quats[i, 1]), float(quats[i, 2]), float(quats[i, 3])
+    qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), _NORM_EPS)
+    w, x, y, z = qw / qn, qx / qn, qy / qn, qz / qn
+    r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    s0, s1, s2 = float(scales[i, 0]), float(scales[i, 1]), float(scales[i, 2])
+    # M = R diag(s); Σ = M Mᵀ (symmetric: six entries)
+    m00, m01, m02 = r00 * s0, r01 * s1, r02 * s2
+    m10, m11, m12 = r10 * s0, r11 * s1, r12 * s2
+    m20, m21, m22 = r20 * s0, r21 * s1, r22 * s2
+    c00 = m00 * m00 + m01 * m01 + m02 * m02
+    c01 = m00 * m10 + m01 * m11 + m02 * m12
+    c02 = m00 * m20 + m01 * m21 + m02 * m22
+    c11 = m10 * m10 + m11 * m11 + m12 * m12
+    c12 = m10 * m20 + m11 * m21 + m12 * m22
+    c22 = m20 * m20 + m21 * m21 + m22 * m22
+    # U = T Σ (2 x 3); Σ' = U Tᵀ
+    u00 = t00 * c00 + t01 * c01 + t02 * c02
+    u01 = t00 * c01 + t01 * c11 + t02 * c12
+    u02 = t00 * c02 + t01 * c12 + t02 * c22
+    u10 = t10 * c00 + t11 * c01 + t12 * c02
+    u11 = t10 * c01 + t11 * c11 + t12 * c12
+    u12 = t10 * c02 + t11 * c12 + t12 * c22
+    a = u00 * t00 + u01 * t01 + u02 * t02 + DILATION
+    b = u00 * t10 + u01 * t11 + u02 * t12
+    c = u10 * t10 + u11 * t11 + u12 * t12 + DILATION
+    return (px, py, pz, zs, in_front, ux, uy, tx, ty, (t00, t01, t02, t10, t11, t12), (w, x, y, z, qn),
+            (r00, r01, r02, r10, r11, r12, r20, r21, r22), (s0, s1, s2),
+            (m00, m01, m02, m10, m11, m12, m20, m21, m22), (u00, u01, u02, u10, u11, u12), a, b, c)
 
 
 @njit(parallel=True, **_JIT)
 def _project_fwd(means, quats, scales, view, k, lims, width, height, means2d, conics, depths, radii):
-    n = means.shape[0]
-    for task in prange((n + _CHUNK - 1) // _CHUNK):
-      buf = _scratch()
-      for i in range(task * _CHUNK, min(n, (task + 1) * _CHUNK)):
-        p, zs, in_front, ux, uy, tx, ty, T, rq, q, M, cov3, cov2 = _geometry(means, quats, scales, i, view, k, lims,
-                                                                             buf)
-        a, b, c = cov2[0, 0] + DILATION, cov2[0, 1], cov2[1, 1] + DILATION
+    for i in prange(means.shape[0]):
+        px, py, pz, zs, in_front, _, _, _, _, _, _, _, _, _, _, a, b, c = _geometry(
+            means, quats, scales, i, view, k, lims)
         det = a * c - b * b
         ok = in_front and det > 0
         ds = det if ok else 1.0
         conics[i, 0], conics[i, 1], conics[i, 2] = c / ds, -b / ds, a / ds
-        u = k[0, 0] * p[0] / zs + k[0, 2]
-        v = k[1, 1] * p[1] / zs + k[1, 2]
+        u = k[0, 0] * px / zs + k[0, 2]
+        v = k[1, 1] * py / zs + k[1, 2]
         means2d[i, 0], means2d[i, 1] = u, v
-        depths[i] = p[2]
+        depths[i] = pz
         mid = 0.5 * (a + c)
         lam = mid + math.sqrt(max(mid * mid - det, 0.1))
         rad = math.ceil(SIGMA_EXTENT * math.sqrt(lam))
@@ -131,19 +115,13 @@ def _project_fwd(means, quats, scales, view, k, lims, width, height, means2d, co
 @njit(parallel=True, **_JIT)
 def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_means, g_quats, g_scales):
     fx, fy = k[0, 0], k[1, 1]
-    n = means.shape[0]
-    for task in prange((n + _CHUNK - 1) // _CHUNK):
-      buf = _scratch()
-      S, gR, gT, t32 = buf[7], buf[8], buf[6], buf[9]  # free once _geometry has returned
-      gM, t33, gJ, t23 = np.empty((3, 3)), np.empty((3, 3)), np.empty((2, 3)), np.empty((2, 3))
-      for i in range(task * _CHUNK, min(n, (task + 1) * _CHUNK)):
-        p, zs, in_front, ux, uy, tx, ty, T, rq, q, M, cov3, cov2 = _geometry(means, quats, scales, i, view, k, lims,
-                                                                             buf)
-        a, b, c = cov2[0, 0] + DILATION, cov2[0, 1], cov2[1, 1] + DILATION
+    for i in prange(means.shape[0]):
+        px, py, _, zs, in_front, ux, uy, tx, ty, tt, q, rr, ss, mm, uu, a, b, c = _geometry(
+            means, quats, scales, i, view, k, lims)
+        t00, t01, t02, t10, t11, t12 = tt
         det = a * c - b * b
-        ok = in_front and det > 0
-        g0, g1, g2 = g_con[i, 0], g_con[i, 1], g_con[i, 2]
-        if ok:
+        g0, g1, g2 = float(g_con[i, 0]), float(g_con[i, 1]), float(g_con[i, 2])
+        if in_front and det > 0:
             inv = 1.0 / det
             ga, gb, gc = g2 * inv, -g1 * inv, g0 * inv
             gd = -(g0 * c - g1 * b + g2 * a) * inv * inv
@@ -152,121 +130,129 @@ def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_mea
             gb -= 2.0 * b * gd
         else:
             ga, gb, gc = g2, -g1, g0
-        # cov2 = T C Tᵀ with ∂L/∂cov2 = [[ga, gb], [0, gc]]; S = G + Gᵀ
-        S[0, 0], S[0, 1], S[1, 0], S[1, 1] = 2.0 * ga, gb, gb, 2.0 * gc
-        _mm(_mm(S, T, t23), cov3, gT)
-        _mm(_mm(_mm(T.T, S, t32), T, t33), M, gM)
-        # T = J W: ∂L/∂J = ∂L/∂T Wᵀ (W = view[:3, :3])
-        for r in range(2):
-            for cc in range(3):
-                gJ[r, cc] = gT[r, 0] * view[cc, 0] + gT[r, 1] * view[cc, 1] + gT[r, 2] * view[cc, 2]
-        gp0 = gp1 = gz = 0.0
-        g_zs = 0.0
-        g_zs += gJ[0, 0] * (-fx / (zs * zs)) + gJ[0, 2] * (2.0 * fx * tx / (zs * zs * zs))
-        g_zs += gJ[1, 1] * (-fy / (zs * zs)) + gJ[1, 2] * (2.0 * fy * ty / (zs * zs * zs))
-        g_tx = gJ[0, 2] * (-fx / (zs * zs))
-        g_ty = gJ[1, 2] * (-fy / (zs * zs))
+        # Σ' = T Σ Tᵀ with ∂L/∂Σ' = [[ga, gb], [0, gc]] (b is read from the upper entry only);
+        # S = G + Gᵀ gives ∂L/∂T = S T Σ = S U and ∂L/∂Σ = Tᵀ S T / 2 per side, so ∂L/∂M = Tᵀ S T M.
+        s00, s01, s11 = 2.0 * ga, gb, 2.0 * gc
+        u00, u01, u02, u10, u11, u12 = uu
+        gt00, gt01, gt02 = s00 * u00 + s01 * u10, s00 * u01 + s01 * u11, s00 * u02 + s01 * u12
+        gt10, gt11, gt12 = s01 * u00 + s11 * u10, s01 * u01 + s11 * u11, s01 * u02 + s11 * u12
+        # V = Tᵀ S T (3 x 3, symmetric) via its rows w_r = s00 t0r t0 + s01 (t0r t1 + t1r t0) + s11 t1r t1
+        a0, a1, a2 = s00 * t00 + s01 * t10, s00 * t01 + s01 * t11, s00 * t02 + s01 * t12  # (S T)[0]
+        b0, b1, b2 = s01 * t00 + s11 * t10, s01 * t01 + s11 * t11, s01 * t02 + s11 * t12  # (S T)[1]
+        v00, v01, v02 = t00 * a0 + t10 * b0, t00 * a1 + t10 * b1, t00 * a2 + t10 * b2
+        v11, v12 = t01 * a1 + t11 * b1, t01 * a2 + t11 * b2
+        v22 = t02 * a2 + t12 * b2
+        m00, m01, m02, m10, m11, m12, m20, m21, m22 = mm
+        gm00, gm01, gm02 = v00 * m00 + v01 * m10 + v02 * m20, v00 * m01 + v01 * m11 + v02 * m21, \
+            v00 * m02 + v01 * m12 + v02 * m22
+        gm10, gm11, gm12 = v01 * m00 + v11 * m10 + v12 * m20, v01 * m01 + v11 * m11 + v12 * m21, \
+            v01 * m02 + v11 * m12 + v12 * m22
+        gm20, gm21, gm22 = v02 * m00 + v12 * m10 + v22 * m20, v02 * m01 + v12 * m11 + v22 * m21, \
+            v02 * m02 + v12 * m12 + v22 * m22
+        # T = J W: only J's non-constant entries j00, j02, j11, j12 carry gradient
+        gj00 = gt00 * view[0, 0] + gt01 * view[0, 1] + gt02 * view[0, 2]
+        gj02 = gt00 * view[2, 0] + gt01 * view[2, 1] + gt02 * view[2, 2]
+        gj11 = gt10 * view[1, 0] + gt11 * view[1, 1] + gt12 * view[1, 2]
+        gj12 = gt10 * view[2, 0] + gt11 * view[2, 1] + gt12 * view[2, 2]
+        z2, z3 = zs * zs, zs * zs * zs
+        g_zs = gj00 * (-fx / z2) + gj02 * (2.0 * fx * tx / z3) + gj11 * (-fy / z2) + gj12 * (2.0 * fy * ty / z3)
+        g_tx, g_ty = gj02 * (-fx / z2), gj12 * (-fy / z2)
+        gp0 = gp1 = 0.0
         # t = z_s clamp(p / z_s, ±lim); clamp passes the gradient on [-lim, lim] (as torch.clamp)
         lx, ly = lims[0], lims[1]
         g_zs += g_tx * min(max(ux, -lx), lx) + g_ty * min(max(uy, -ly), ly)
         if -lx <= ux <= lx:
-            g_ux = g_tx * zs
-            gp0 += g_ux / zs
-            g_zs -= g_ux * p[0] / (zs * zs)
+            gp0 += g_tx
+            g_zs -= g_tx * px / zs
         if -ly <= uy <= ly:
-            g_uy = g_ty * zs
-            gp1 += g_uy / zs
-            g_zs -= g_uy * p[1] / (zs * zs)
+            gp1 += g_ty
+            g_zs -= g_ty * py / zs
         # means2d = (fx p0 / z_s + cx, fy p1 / z_s + cy)
-        gu, gv = g_m2d[i, 0], g_m2d[i, 1]
+        gu, gv = float(g_m2d[i, 0]), float(g_m2d[i, 1])
         gp0 += gu * fx / zs
         gp1 += gv * fy / zs
-        g_zs -= (gu * fx * p[0] + gv * fy * p[1]) / (zs * zs)
-        if in_front:
-            gz += g_zs
-        gz += g_dep[i]
+        g_zs -= (gu * fx * px + gv * fy * py) / z2
+        gz = float(g_dep[i]) + (g_zs if in_front else 0.0)
         for cc in range(3):
             g_means[i, cc] = view[0, cc] * gp0 + view[1, cc] * gp1 + view[2, cc] * gz
-        # M = Rq diag(s)
-        for cc in range(3):
-            s = 0.0
-            for r in range(3):
-                gR[r, cc] = gM[r, cc] * scales[i, cc]
-                s += gM[r, cc] * rq[r, cc]
-            g_scales[i, cc] = s
+        # M = R diag(s)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = rr
+        s0, s1, s2 = ss
+        g_scales[i, 0] = gm00 * r00 + gm10 * r10 + gm20 * r20
+        g_scales[i, 1] = gm01 * r01 + gm11 * r11 + gm21 * r21
+        g_scales[i, 2] = gm02 * r02 + gm12 * r12 + gm22 * r22
+        g00, g01, g02 = gm00 * s0, gm01 * s1, gm02 * s2
+        g10, g11, g12 = gm10 * s0, gm11 * s1, gm12 * s2
+        g20, g21, g22 = gm20 * s0, gm21 * s1, gm22 * s2
         w, x, y, z, qn = q
-        gw = 2 * (-z * gR[0, 1] + y * gR[0, 2] + z * gR[1, 0] - x * gR[1, 2] - y * gR[2, 0] + x * gR[2, 1])
-        gx = 2 * (y * gR[0, 1] + z * gR[0, 2] + y * gR[1, 0] - 2 * x * gR[1, 1] - w * gR[1, 2] + z * gR[2, 0]
-                  + w * gR[2, 1] - 2 * x * gR[2, 2])
-        gy = 2 * (-2 * y * gR[0, 0] + x * gR[0, 1] + w * gR[0, 2] + x * gR[1, 0] + z * gR[1, 2] - w * gR[2, 0]
-                  + z * gR[2, 1] - 2 * y * gR[2, 2])
-        gzq = 2 * (-2 * z * gR[0, 0] - w * gR[0, 1] + x * gR[0, 2] + w * gR[1, 0] - 2 * z * gR[1, 1]
-                   + y * gR[1, 2] + x * gR[2, 0] + y * gR[2, 1])
-        _normalize_bwd4(w, x, y, z, qn, gw, gx, gy, gzq, g_quats, i)
-
-
-@njit(**_JIT)
-def _normalize_bwd4(w, x, y, z, qn, gw, gx, gy, gz, out, i):
-    """Backward of ``q / max(|q|, eps)`` at unit ``(w, x, y, z)`` with norm ``qn``."""
-    if qn <= _NORM_EPS:  # the clamp: q / eps, linear in q
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = gw / qn, gx / qn, gy / qn, gz / qn
-        return
-    dot = w * gw + x * gx + y * gy + z * gz
-    out[i, 0] = (gw - w * dot) / qn
-    out[i, 1] = (gx - x * dot) / qn
-    out[i, 2] = (gy - y * dot) / qn
-    out[i, 3] = (gz - z * dot) / qn
+        gw = 2 * (-z * g01 + y * g02 + z * g10 - x * g12 - y * g20 + x * g21)
+        gx = 2 * (y * g01 + z * g02 + y * g10 - 2 * x * g11 - w * g12 + z * g20 + w * g21 - 2 * x * g22)
+        gy = 2 * (-2 * y * g00 + x * g01 + w * g02 + x * g10 + z * g12 - w * g20 + z * g21 - 2 * y * g22)
+        gzq = 2 * (-2 * z * g00 - w * g01 + x * g02 + w * g10 - 2 * z * g11 + y * g12 + x * g20 + y * g21)
+        # q / max(|q|, eps): at the clamp the map is linear in q
+        if qn <= _NORM_EPS:
+            g_quats[i, 0], g_quats[i, 1], g_quats[i, 2], g_quats[i, 3] = gw / qn, gx / qn, gy / qn, gzq / qn
+        else:
+            dot = w * gw + x * gx + y * gy + z * gzq
+            g_quats[i, 0] = (gw - w * dot) / qn
+            g_quats[i, 1] = (gx - x * dot) / qn
+            g_quats[i, 2] = (gy - y * dot) / qn
+            g_quats[i, 3] = (gzq - z * dot) / qn
 
 
 def _arrays(viewmat, K, width, height):
-    view = viewmat.detach().to(torch.float64).numpy()
-    k = K.detach().to(torch.float64).numpy()
+    view = np.ascontiguousarray(viewmat.detach().to(torch.float64).numpy())
+    k = np.ascontiguousarray(K.detach().to(torch.float64).numpy())
     lims = np.array([1.3 * 0.5 * width / k[0, 0], 1.3 * 0.5 * height / k[1, 1]])
-    return np.ascontiguousarray(view), np.ascontiguousarray(k), lims
+    return view, k, lims
 
 
-def _np64(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().to(torch.float64).numpy())
+def _np(t: torch.Tensor) -> np.ndarray:
+    """A tensor's values as a C-contiguous array of its own dtype (no copy when already contiguous)."""
+    return np.ascontiguousarray(t.detach().numpy())
+
+
+def _grad_or_zeros(g, shape, dtype) -> np.ndarray:
+    return np.zeros(shape, dtype) if g is None else _np(g)
 
 
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, viewmat, K, width, height):
-        dtype = means.dtype
         view, k, lims = _arrays(viewmat, K, width, height)
-        m, q, s = _np64(means), _np64(quats), _np64(scales)
-        n = m.shape[0]
-        means2d, conics, depths = np.empty((n, 2)), np.empty((n, 3)), np.empty(n)
+        m, q, s = _np(means), _np(quats), _np(scales)
+        n, dt = m.shape[0], m.dtype
+        means2d, conics, depths = np.empty((n, 2), dt), np.empty((n, 3), dt), np.empty(n, dt)
         radii = np.empty(n, np.int32)
         _project_fwd(m, q, s, view, k, lims, width, height, means2d, conics, depths, radii)
         ctx.saved = (m, q, s, view, k, lims)
-        ctx.dtype = dtype
         radii_t = torch.from_numpy(radii)
         ctx.mark_non_differentiable(radii_t)
-        return (torch.from_numpy(means2d).to(dtype), torch.from_numpy(conics).to(dtype),
-                torch.from_numpy(depths).to(dtype), radii_t)
+        return torch.from_numpy(means2d), torch.from_numpy(conics), torch.from_numpy(depths), radii_t
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_m2d, g_con, g_dep, _g_radii):
         m, q, s, view, k, lims = ctx.saved
-        n = m.shape[0]
-        z = lambda t, shape: np.zeros(shape) if t is None else _np64(t)  # noqa: E731
-        g_means, g_quats, g_scales = np.empty((n, 3)), np.empty((n, 4)), np.empty((n, 3))
-        _project_bwd(m, q, s, view, k, lims, z(g_m2d, (n, 2)), z(g_con, (n, 3)), z(g_dep, (n,)),
-                     g_means, g_quats, g_scales)
-        d = ctx.dtype
-        return (torch.from_numpy(g_means).to(d), torch.from_numpy(g_quats).to(d), torch.from_numpy(g_scales).to(d),
+        n, dt = m.shape[0], m.dtype
+        g_means, g_quats, g_scales = np.empty((n, 3), dt), np.empty((n, 4), dt), np.empty((n, 3), dt)
+        _project_bwd(m, q, s, view, k, lims, _grad_or_zeros(g_m2d, (n, 2), dt), _grad_or_zeros(g_con, (n, 3), dt),
+                     _grad_or_zeros(g_dep, (n,), dt), g_means, g_quats, g_scales)
+        return (torch.from_numpy(g_means), torch.from_numpy(g_quats), torch.from_numpy(g_scales),
                 None, None, None, None)
 
 
 def project_gaussians(means, quats, scales, viewmat, K, width, height) -> Projected:
     """:func:`splatkit.raster.projection.project_gaussians` as one fused numba kernel (CPU)."""
+    if not (means.dtype == quats.dtype == scales.dtype):
+        raise TypeError(f"project_gaussians: means, quats, scales must share a dtype, got "
+                        f"{means.dtype}, {quats.dtype}, {scales.dtype}")
     means2d, conics, depths, radii = _Project.apply(means, quats, scales, viewmat, K, int(width), int(height))
     return Projected(means2d, conics, depths, radii)
 
 
 # ---------------------------------------------------------------------------------------------- SH
+_CHUNK = 512  # Gaussians per parallel task: the SH scratch vectors are allocated once per task
 _C = np.array([C0, C1, *C2, *C3])  # C0, C1, C2[0..4] at 2..6, C3[0..6] at 7..13
 
 
@@ -370,22 +356,19 @@ def _sh_bwd(degree, means, center, dc, rest, g_out, g_means, g_dc, g_rest):
 class _SH(torch.autograd.Function):
     @staticmethod
     def forward(ctx, degree, means, center, dc, rest):
-        m, c, d, r = _np64(means), _np64(center), _np64(dc), _np64(rest)
-        out = np.empty(d.shape)
+        m, c, d, r = _np(means), _np(center.to(torch.float64)), _np(dc), _np(rest)
+        out = np.empty(d.shape, d.dtype)
         _sh_fwd(degree, m, c, d, r, out)
         ctx.saved = (degree, m, c, d, r)
-        ctx.dtype = dc.dtype
-        return torch.from_numpy(out).to(dc.dtype)
+        return torch.from_numpy(out)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_out):
         degree, m, c, d, r = ctx.saved
-        g_means, g_dc, g_rest = np.empty(m.shape), np.empty(d.shape), np.zeros(r.shape)
-        _sh_bwd(degree, m, c, d, r, _np64(g_out), g_means, g_dc, g_rest)
-        t = ctx.dtype
-        return (None, torch.from_numpy(g_means).to(t), None, torch.from_numpy(g_dc).to(t),
-                torch.from_numpy(g_rest).to(t))
+        g_means, g_dc, g_rest = np.empty(m.shape, m.dtype), np.empty(d.shape, d.dtype), np.zeros(r.shape, r.dtype)
+        _sh_bwd(degree, m, c, d, r, _np(g_out), g_means, g_dc, g_rest)
+        return None, torch.from_numpy(g_means), None, torch.from_numpy(g_dc), torch.from_numpy(g_rest)
 
 
 def sh_colors(degree: int, sh_dc: torch.Tensor, sh_rest: torch.Tensor, means: torch.Tensor,

@@ -36,6 +36,8 @@ from splatkit.raster import change_stream, rasterize
 from splatkit.train import TrainConfig, TrainView, fit
 
 MASK_KINDS = ("f", "s", "fs")
+#: Densification budget of ``max_gaussians="auto"``, per pixel of one reference image.
+AUTO_GAUSSIANS_PER_PIXEL = 1.0
 #: Steps that train the change channels in the paper: 3000 joint + 3000 augmented.
 PAPER_CHANGE_STEPS = 6000
 
@@ -73,8 +75,11 @@ class DetectConfig:
         ``max(1, 6000 / (change_iterations + aug_iterations))``. Adam moves a parameter by about
         its learning rate per step, so this keeps the reach of c̃ at the paper's 6000 change steps
         when a run uses fewer; at the paper's iteration counts it is exactly the paper's value.
-    max_gaussians : int, optional
-        Densification stops growing beyond this count (CPU memory / time guard).
+    max_gaussians : int, "auto" or None
+        Densification stops growing beyond this count. ``"auto"`` (default): one Gaussian per pixel
+        of a reference image (32 400 at 240x135), see :data:`AUTO_GAUSSIANS_PER_PIXEL`; ``None``:
+        unlimited, as 3DGS (at 240x135 the paper's schedule then grows to ~200k Gaussians, which
+        makes each step ~3x slower for no gain a 240x135 mask can show).
     """
 
     ref_iterations: int = 7000
@@ -90,7 +95,7 @@ class DetectConfig:
     change_opacity_init: float = 0.1
     change_lr: float | None = None
     sh_degree: int = 3
-    max_gaussians: int | None = 200_000
+    max_gaussians: int | str | None = "auto"
     seed: int = 0
     backend: str = "auto"
 
@@ -99,6 +104,17 @@ class DetectConfig:
             raise ValueError(f"masks must be one of {MASK_KINDS} or external:DIR, got {self.masks!r}")
         if not 0 <= self.change_sh_degree <= 3:
             raise ValueError(f"change SH degree must be in 0..3, got {self.change_sh_degree}")
+        if not (self.max_gaussians in ("auto", None) or (isinstance(self.max_gaussians, int)
+                                                            and self.max_gaussians > 0)):
+            raise ValueError(f"max_gaussians must be a positive int, 'auto' or None, got {self.max_gaussians!r}")
+
+    def resolved(self, instance: Instance) -> DetectConfig:
+        """This configuration with ``max_gaussians="auto"`` replaced by the instance's budget."""
+        if self.max_gaussians != "auto":
+            return self
+        views = instance.reference or instance.inference
+        pixels = views[0].camera.width * views[0].camera.height if views else 0
+        return replace(self, max_gaussians=max(1, round(AUTO_GAUSSIANS_PER_PIXEL * pixels)))
 
     @property
     def effective_change_lr(self) -> float:
@@ -109,7 +125,12 @@ class DetectConfig:
         return TrainConfig().change_lr * max(1.0, PAPER_CHANGE_STEPS / max(steps, 1))
 
     def train_config(self, stage: str) -> TrainConfig:
-        """The optimiser settings of stage ``"reference"``, ``"change"`` or ``"augment"``."""
+        """The optimiser settings of stage ``"reference"``, ``"change"`` or ``"augment"``.
+
+        ``max_gaussians`` must be resolved first (:meth:`resolved`).
+        """
+        if self.max_gaussians == "auto":
+            raise ValueError("DetectConfig.train_config: resolve max_gaussians='auto' with .resolved(instance) first")
         base = TrainConfig(max_sh_degree=self.sh_degree, max_gaussians=self.max_gaussians, seed=self.seed,
                            backend=self.backend, change_lr=self.effective_change_lr)
         if stage == "reference":
@@ -158,7 +179,7 @@ def fit_reference(instance: Instance, config: DetectConfig, *, progress=True) ->
     if len(instance.points) == 0:
         raise ValueError(f"{instance.root}: the COLMAP model has no 3D points to initialise the Gaussians")
     init = Gaussians.from_points(instance.points, instance.colors, sh_degree=config.sh_degree)
-    cfg = config.train_config("reference")
+    cfg = config.resolved(instance).train_config("reference")
     return fit(init, train_views(instance.reference), cfg, extent=reference_extent(instance),
                progress="1/4 reference 3DGS" if progress else False).gaussians
 
@@ -219,7 +240,7 @@ def fit_change(g_ref: Gaussians, instance: Instance, targets: np.ndarray, config
     """Stage 3: Change-3DGS_inf from 3DGS_ref, RGB on the inference images + change on ``targets``."""
     init = g_ref.with_change(config.change_sh_degree, value=config.change_value_init,
                              opacity=config.change_opacity_init)
-    return fit(init, train_views(instance.inference, targets), config.train_config("change"),
+    return fit(init, train_views(instance.inference, targets), config.resolved(instance).train_config("change"),
                extent=reference_extent(instance), progress="2/4 change 3DGS" if progress else False).gaussians
 
 
@@ -240,7 +261,7 @@ def augment(
     ref_targets = ref_masks.select(config.masks if config.masks in MASK_KINDS else "fs")
     views = train_views(instance.inference, inf_targets, with_images=False)
     views += train_views(instance.reference, ref_targets, with_images=False)
-    g_aug = fit(g_change, views, config.train_config("augment"), extent=reference_extent(instance),
+    g_aug = fit(g_change, views, config.resolved(instance).train_config("augment"), extent=reference_extent(instance),
                 progress="3/4 augmented change" if progress else False).gaussians
     return g_aug, ref_masks
 
@@ -372,7 +393,7 @@ class Pipeline:
         return value
 
     def run(self) -> PipelineResult:
-        cfg, inst, c = self.config, self.instance, self.cache.dir
+        cfg, inst, c = self.config.resolved(self.instance), self.instance, self.cache.dir
         if not inst.inference:
             raise ValueError(f"{inst.root}: no inference images (file names containing 'test')")
         seconds: dict[str, float] = {}

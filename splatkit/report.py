@@ -114,7 +114,7 @@ def write_outputs(result: PipelineResult, instance: Instance, run_dir: str | os.
         "n_gaussians": len(result.g_final),
         "stage_seconds": {k: round(v, 2) for k, v in result.stage_seconds.items()},
         "empty_candidate_views": int(m.is_empty(config.masks if len(config.masks) <= 2 else "fs").sum()),
-        "config": {k: v for k, v in vars(config).items()},
+        "config": dict(vars(config.resolved(instance))),
     }
     summary["psnr"] = render_quality(result, instance, config)
     table = evaluate_run(result, instance, config)

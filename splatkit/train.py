@@ -337,13 +337,16 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
         view = views[order.pop()]
         g = opt.gaussians
         use_change = g.has_change and view.change_target is not None
+        use_rgb = config.train_colors and view.image is not None
+        if not (use_rgb or use_change):
+            continue
         out = rasterize(
             g, view.camera, background=background, sh_degree=sh_degree,
             extra={"change": change_stream(g, view.camera)} if use_change else None, backend=config.backend,
-            check_finite=False,
+            check_finite=False, rgb=use_rgb,
         )
         loss = torch.zeros(())
-        if config.train_colors and view.image is not None:
+        if use_rgb:
             loss = loss + photometric_loss(out.rgb, view.image, config.lambda_dssim)
         if use_change:
             loss = loss + photometric_loss(out.extra["change"], view.change_target[None], config.lambda_dssim)

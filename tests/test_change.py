@@ -113,5 +113,20 @@ def test_change_lr_keeps_the_papers_reach():
     paper = DetectConfig()
     assert paper.effective_change_lr == pytest.approx(2.5e-3 / 20)  # the paper's value at 3000 + 3000 steps
     assert replace(paper, change_iterations=1000, aug_iterations=500).effective_change_lr == pytest.approx(5e-4)
-    assert replace(paper, change_lr=1e-3).train_config("change").change_lr == 1e-3
-    assert paper.train_config("augment").change_lr == paper.effective_change_lr
+    fixed = replace(paper, max_gaussians=None)  # train_config needs a resolved Gaussian budget
+    assert replace(fixed, change_lr=1e-3).train_config("change").change_lr == 1e-3
+    assert fixed.train_config("augment").change_lr == paper.effective_change_lr
+
+
+def test_auto_gaussian_budget_is_one_per_reference_pixel(instance):
+    """``max_gaussians="auto"`` resolves to W x H of a reference image; explicit values pass through."""
+    cam = instance.reference[0].camera
+    resolved = DetectConfig().resolved(instance)
+    assert resolved.max_gaussians == cam.width * cam.height
+    assert resolved.train_config("reference").max_gaussians == cam.width * cam.height
+    assert DetectConfig(max_gaussians=1234).resolved(instance).max_gaussians == 1234
+    assert DetectConfig(max_gaussians=None).resolved(instance).train_config("change").max_gaussians is None
+    with pytest.raises(ValueError, match="resolve"):
+        DetectConfig().train_config("reference")
+    with pytest.raises(ValueError, match="max_gaussians"):
+        DetectConfig(max_gaussians=0)

@@ -302,3 +302,34 @@ def test_fused_projection_gradcheck():
 
     inputs = [t.detach().clone().requires_grad_() for t in (g.means, g.quats, g.scales, g.sh_dc, g.sh_rest)]
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_extra_stream_alone_equals_the_full_render(backend):
+    """``rgb=False`` composites the change stream alone: same values and gradients as in the full pass
+    (the change stream has its own transmittance, so the RGB stream never influences it), float64."""
+    g, cam = scene(n=300, seed=40, dtype=torch.float64)
+    results = []
+    for rgb in (True, False):
+        g2 = g.detach()
+        for t in g2.tensors().values():
+            t.requires_grad_(True)
+        out = rasterize(g2, cam, extra={"change": change_stream(g2, cam)}, backend=backend, rgb=rgb)
+        gen = torch.Generator().manual_seed(3)
+        loss = sum((t * torch.randn(t.shape, generator=gen, dtype=t.dtype)).sum()
+                   for t in (out.extra["change"], out.extra_alpha["change"]))
+        loss.backward()
+        results.append((out, {k: t.grad for k, t in g2.tensors().items()}))
+    (full, g_full), (alone, g_alone) = results
+    assert alone.rgb is None and alone.alpha is None and alone.depth is None
+    assert torch.equal(alone.extra["change"], full.extra["change"])
+    assert torch.equal(alone.extra_alpha["change"], full.extra_alpha["change"])
+    assert full.extra_alpha["change"].max() > 0.5  # the stream is not trivially empty
+    for name in ("change", "change_opacity_logits", "means", "log_scales", "quats", "opacity_logits"):
+        a, b = g_full[name], g_alone[name]
+        if a is None or b is None:
+            assert (a is None or not a.any()) and (b is None or not b.any()), name
+        else:
+            torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=name)
+    with pytest.raises(ValueError, match="rgb=False"):
+        rasterize(g, cam, backend=backend, rgb=False)

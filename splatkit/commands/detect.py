@@ -38,10 +38,26 @@ def add_detect_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--change-lr", type=float, default=None,
                    help="learning rate of the change value c̃ (default: the paper's 1.25e-4, scaled up by "
                         "6000 / (change + aug iterations) when a run has fewer change steps than the paper)")
-    g.add_argument("--max-gaussians", type=int, default=200_000, help="stop densifying beyond this many")
+    g.add_argument("--max-gaussians", type=gaussian_budget, default="auto",
+                   help="stop densifying beyond this many Gaussians: a number, 'auto' (default: one per pixel of a "
+                        "reference image, 32400 at 240x135) or 'none' (unlimited, as 3DGS)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--backend", default="auto", choices=["auto", "torch", "numba"], help="rasterizer backend")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def gaussian_budget(value: str) -> int | str | None:
+    """``--max-gaussians``: a positive count, ``auto`` or ``none``."""
+    text = str(value).strip().lower()
+    if text in ("auto", "none"):
+        return None if text == "none" else "auto"
+    try:
+        count = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, 'auto' or 'none', got {value!r}") from None
+    if count <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, 'auto' or 'none', got {value!r}")
+    return count
 
 
 def config_from_args(args) -> DetectConfig:

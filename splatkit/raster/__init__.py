@@ -53,6 +53,7 @@ class RenderOutput:
     Attributes
     ----------
     rgb : (3, H, W) float
+        None when rendered with ``rgb=False`` (as ``alpha`` and ``depth``).
     alpha : (H, W) float
         Accumulated opacity ``1 - T_end``.
     depth : (H, W) float
@@ -67,9 +68,9 @@ class RenderOutput:
         Screen positions; retains its gradient (the view-space gradient for densification).
     """
 
-    rgb: torch.Tensor
-    alpha: torch.Tensor
-    depth: torch.Tensor
+    rgb: torch.Tensor | None
+    alpha: torch.Tensor | None
+    depth: torch.Tensor | None
     extra: dict[str, torch.Tensor] = field(default_factory=dict)
     extra_alpha: dict[str, torch.Tensor] = field(default_factory=dict)
     radii: torch.Tensor | None = None
@@ -120,6 +121,7 @@ def rasterize(
     extra: Mapping[str, Stream] | None = None,
     backend: str = "auto",
     check_finite: bool = True,
+    rgb: bool = True,
 ) -> RenderOutput:
     """Render Gaussians into one camera.
 
@@ -140,6 +142,9 @@ def rasterize(
     check_finite : bool
         Raise ``ValueError`` on NaN / infinite parameters (default). A full pass over every
         parameter: the training loop validates its input once and skips it per step.
+    rgb : bool
+        False: composite only the extra stream; ``rgb``, ``alpha`` and ``depth`` of the output are
+        None and the colour SH is not evaluated (change-only training does about half the work).
 
     Returns
     -------
@@ -156,9 +161,14 @@ def rasterize(
     extra = dict(extra or {})
     if len(extra) > 1:
         raise ValueError(f"rasterize: at most one extra stream per call, got {sorted(extra)}")
+    if not rgb and not extra:
+        raise ValueError("rasterize: rgb=False needs an extra stream (there would be nothing to render)")
 
     if len(gaussians) == 0:
-        return _empty_output(bg, width, height, extra, device, dtype)
+        out = _empty_output(bg, width, height, extra, device, dtype)
+        if not rgb:
+            out.rgb = out.alpha = out.depth = None
+        return out
 
     module = importlib.import_module(BACKENDS[resolve_backend(backend, device)])
     # A backend may bring fused projection / SH kernels; they must equal the reference's (tested).
@@ -166,7 +176,9 @@ def rasterize(
     projected = project(gaussians.means, gaussians.quats, gaussians.scales, viewmat, K, width, height)
     if projected.means2d.requires_grad:
         projected.means2d.retain_grad()
-    if hasattr(module, "sh_colors"):
+    if not rgb:
+        colors = projected.depths.new_zeros(len(gaussians), 3)  # not composited
+    elif hasattr(module, "sh_colors"):
         colors = module.sh_colors(degree, gaussians.sh_dc, gaussians.sh_rest, gaussians.means, center)
     else:
         colors = eval_sh(degree, gaussians.sh, view_directions(gaussians.means, center))
@@ -179,16 +191,14 @@ def rasterize(
     (name, stream), = extra.items() if extra else ((None, None),)
     image, alpha, extra_image, extra_alpha = composite(
         projected.means2d, projected.conics, gaussians.opacities, colors_depth, bins, width, height, bg_depth,
-        None if stream is None else stream.values, None if stream is None else stream.opacities,
+        None if stream is None else stream.values, None if stream is None else stream.opacities, main=rgb,
     )
-    acc_depth = image[..., 3]
-    out = RenderOutput(
-        rgb=image[..., :3].permute(2, 0, 1),
-        alpha=alpha,
-        depth=torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth)),
-        radii=projected.radii,
-        means2d=projected.means2d,
-    )
+    out = RenderOutput(rgb=None, alpha=None, depth=None, radii=projected.radii, means2d=projected.means2d)
+    if rgb:
+        acc_depth = image[..., 3]
+        out.rgb = image[..., :3].permute(2, 0, 1)
+        out.alpha = alpha
+        out.depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
     if name is not None:
         out.extra[name] = extra_image.permute(2, 0, 1)
         out.extra_alpha[name] = extra_alpha

@@ -116,7 +116,7 @@ _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 
 
 @njit(parallel=True, **_JIT)
-def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_extra, gids, tile_ranges,
+def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids, tile_ranges,
                     tiles_x, pix_x, pix_y, background, consts,
                     image, alpha, x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop):
     """Front-to-back compositing of every tile; writes the outputs in place.
@@ -125,7 +125,9 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     ----------
     means2d (N, 2), conics (N, 3), opacities (N,), colors (N, C), x_opacities (N,), x_values (N, E)
         Screen-space Gaussians in one float dtype (``x_`` = extra stream; ``E = 0`` without it).
-    has_extra : bool
+    has_main, has_extra : bool
+        Which streams to composite (``has_main=False``: the extra stream alone, for change-only
+        training; the main outputs are then the background and 0).
     gids (I,) int64, tile_ranges (T + 1,) int64, tiles_x : int
         The tile bins.
     pix_x (W,), pix_y (H,)
@@ -154,10 +156,10 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         x_acc = np.zeros((n_pix, n_x))
         acc_w = np.zeros(n_pix)
         x_acc_w = np.zeros(n_pix)
-        stop = np.full(n_pix, end - start, np.int32)
+        stop = np.full(n_pix, end - start if has_main else 0, np.int32)
         x_stop = np.full(n_pix, end - start, np.int32)
-        state = np.full(n_pix, np.uint8(0 if has_extra else _EXTRA_DONE))
-        running = 2 * n_pix if has_extra else n_pix  # (pixel, stream) pairs still compositing
+        state = np.full(n_pix, np.uint8((0 if has_extra else _EXTRA_DONE) | (0 if has_main else _MAIN_DONE)))
+        running = n_pix * (int(has_main) + int(has_extra))  # (pixel, stream) pairs still compositing
         rounded = np.empty(1, consts.dtype)  # float64 -> dtype rounding, as torch.cumprod's output
         for k in range(start, end):
             if running == 0:
@@ -246,8 +248,8 @@ def _dot(grad, i, j, values, g):
 
 
 @njit(parallel=True, **_JIT)
-def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_extra, gids, tile_ranges,
-                     tiles_x, pix_x, pix_y, background, consts, t_end, x_t_end, n_stop, x_n_stop,
+def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids,
+                     tile_ranges, tiles_x, pix_x, pix_y, background, consts, t_end, x_t_end, n_stop, x_n_stop,
                      grad_image, grad_alpha, grad_x_image, grad_x_alpha, grad_isect):
     """Back-to-front gradients of every tile into ``grad_isect`` (I, 7 + C + E) float64.
 
@@ -425,14 +427,14 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, background, x_values, x_opacities, gids, tile_ranges,
-                tiles_x, width, height, has_extra):
+                tiles_x, width, height, has_main, has_extra):
         dtype = means2d.dtype
         npd = torch.empty(0, dtype=dtype).numpy().dtype
         arrays = (
             _np(means2d), _np(conics, dtype), _np(opacities, dtype), _np(colors, dtype),
             _np(x_opacities, dtype), _np(x_values, dtype),
         )
-        common = (has_extra, _np(gids, torch.int64), _np(tile_ranges, torch.int64), tiles_x,
+        common = (has_main, has_extra, _np(gids, torch.int64), _np(tile_ranges, torch.int64), tiles_x,
                   np.arange(width, dtype=npd) + npd.type(0.5), np.arange(height, dtype=npd) + npd.type(0.5),
                   _np(background, torch.float64), _constants(npd))
         n_ch, n_x = colors.shape[1], x_values.shape[1]
@@ -462,7 +464,7 @@ class _Composite(torch.autograd.Function):
         for grad, shape in ((grad_image, (height, width, n_ch)), (grad_alpha, (height, width)),
                             (grad_x_image, (height, width, n_x)), (grad_x_alpha, (height, width))):
             upstream.append(np.zeros(shape) if grad is None else _np(grad, torch.float64))
-        gids = common[1]
+        gids = common[2]
         grad_isect = _scratch("grad_isect", (gids.shape[0], _G_COLORS + n_ch + n_x))
         with numba.parallel_chunksize(1):
             _backward_kernel(*arrays, *common, *state, *upstream, grad_isect)
@@ -473,7 +475,7 @@ class _Composite(torch.autograd.Function):
         grad_background = torch.from_numpy((upstream[0] * t_end[..., None]).sum((0, 1))).to(ctx.dtype)
         return (grad[:, _G_MX:_G_MY + 1], grad[:, _G_A:_G_C + 1], grad[:, _G_O],
                 grad[:, _G_COLORS:_G_COLORS + n_ch], grad_background,
-                grad[:, _G_COLORS + n_ch:], grad[:, _G_XO], None, None, None, None, None, None)
+                grad[:, _G_COLORS + n_ch:], grad[:, _G_XO], None, None, None, None, None, None, None)
 
 
 def composite(
@@ -487,6 +489,7 @@ def composite(
     background: torch.Tensor,
     extra_values: torch.Tensor | None = None,
     extra_opacities: torch.Tensor | None = None,
+    main: bool = True,
 ):
     """Alpha-composite projected Gaussians tile by tile (numba, CPU); differentiable.
 
@@ -503,11 +506,14 @@ def composite(
     background : (C,) float
     extra_values : (N, E) float, optional
     extra_opacities : (N,) float, optional
+    main : bool
+        False: composite the extra stream alone (``image`` and ``alpha`` are None) -- about half
+        the work, for steps whose loss sees only the extra stream.
 
     Returns
     -------
-    image : (H, W, C)
-    alpha : (H, W)
+    image : (H, W, C) or None
+    alpha : (H, W) or None
     extra : (H, W, E) or None
     extra_alpha : (H, W) or None
     """
@@ -519,14 +525,18 @@ def composite(
     has_extra = extra_values is not None
     if has_extra != (extra_opacities is not None):
         raise ValueError("composite: extra_values and extra_opacities must be given together")
+    if not (main or has_extra):
+        raise ValueError("composite: main=False needs an extra stream (there would be nothing to composite)")
     n = means2d.shape[0]
     if not has_extra:
         extra_values = means2d.new_zeros(n, 0)
         extra_opacities = means2d.new_zeros(n)
     image, alpha, x_image, x_alpha = _Composite.apply(
         means2d, conics, opacities, colors, background, extra_values, extra_opacities,
-        bins.gaussian_ids, bins.tile_ranges, bins.tiles_x, width, height, has_extra,
+        bins.gaussian_ids, bins.tile_ranges, bins.tiles_x, width, height, main, has_extra,
     )
+    if not main:
+        image, alpha = None, None
     if not has_extra:
         return image, alpha, None, None
     return image, alpha, x_image, x_alpha

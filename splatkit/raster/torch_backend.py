@@ -66,6 +66,7 @@ def composite(
     extra_values: torch.Tensor | None = None,
     extra_opacities: torch.Tensor | None = None,
     max_elements: int = 1 << 24,
+    main: bool = True,
 ):
     """Alpha-composite projected Gaussians tile by tile.
 
@@ -90,11 +91,14 @@ def composite(
     extra_opacities : (N,) float, optional
     max_elements : int
         Bound on the size of the padded per-chunk block (memory control).
+    main : bool
+        False: only the extra stream is wanted (``image`` and ``alpha`` are returned as None; this
+        reference still computes them, the fast backend skips them).
 
     Returns
     -------
-    image : (H, W, C)
-    alpha : (H, W)
+    image : (H, W, C) or None
+    alpha : (H, W) or None
         ``1 - T_end`` of the main stream.
     extra : (H, W, E) or None
     extra_alpha : (H, W) or None
@@ -146,6 +150,8 @@ def composite(
         results += [_untile(out_extra, bins, width, height), _untile(out_extra_alpha, bins, width, height)]
     else:
         results += [None, None]
+    if not main:
+        results[:2] = [None, None]
     return tuple(results)
 
 

@@ -192,6 +192,24 @@ def _split_samples(g: Gaussians, generator: torch.Generator, n_samples: int = 2)
     return replace(rep, means=means, log_scales=torch.log(scales / (0.8 * n_samples)))
 
 
+def _within_budget(hot: torch.Tensor, grads: torch.Tensor, room: int) -> torch.Tensor:
+    """The ``room`` highest-gradient Gaussians of ``hot`` (all of them when they fit).
+
+    A clone or a split adds one Gaussian, so densifying ``room`` of them fills the budget exactly;
+    the pruning after each round frees room again, so a capped model keeps splitting and cloning
+    where the view-space gradient is largest instead of freezing its layout (the first version
+    skipped a whole round when it did not fit: at 240x135, where most Gaussians are "hot", the
+    model never grew beyond its SfM initialisation and then only lost Gaussians to pruning).
+    """
+    n_hot = int(hot.sum())
+    if n_hot <= room:
+        return hot
+    keep = torch.zeros_like(hot)
+    if room > 0:
+        keep[torch.topk(torch.where(hot, grads, torch.full_like(grads, -math.inf)), room).indices] = True
+    return keep
+
+
 def densify_and_prune(
     opt: _Optimiser, stats: _DensifyStats, config: TrainConfig, extent: float, step: int, generator: torch.Generator
 ) -> None:
@@ -201,8 +219,8 @@ def densify_and_prune(
     grads = torch.nan_to_num(stats.grad_sum / stats.count, nan=0.0)
     max_scale = g.scales.detach().max(dim=1).values
     hot = grads >= config.densify_grad_threshold
-    if config.max_gaussians is not None and n + int(hot.sum()) > config.max_gaussians:
-        hot = torch.zeros_like(hot)  # budget reached: keep refining what exists, stop growing
+    if config.max_gaussians is not None:
+        hot = _within_budget(hot, grads, config.max_gaussians - n)
     small = max_scale <= config.percent_dense * extent
     clone, split = hot & small, hot & ~small
     if bool(clone.any() | split.any()):

@@ -88,6 +88,23 @@ def test_densify_clones_small_and_splits_large_keeping_adam_state():
     assert float(state["exp_avg"][2:].abs().sum()) == 0.0  # fresh moments for the new ones
 
 
+@pytest.mark.parametrize("budget, cloned", [(6, [0, 1, 2]), (5, [0, 1]), (4, [1]), (3, []), (100, [0, 1, 2])])
+def test_budget_densifies_the_highest_gradients_that_fit(budget, cloned):
+    """Over the budget, the hottest Gaussians that fit are densified (not none of them)."""
+    points = np.stack([np.arange(3.0), np.zeros(3), np.zeros(3)], 1)
+    g = Gaussians.from_points(points, sh_degree=0, opacity=0.5)
+    g.log_scales[:] = np.log(0.001)  # all small: each densified Gaussian is cloned (+1)
+    cfg = TrainConfig(densify_grad_threshold=1e-3, percent_dense=0.01, max_gaussians=budget)
+    opt = _one_step_optimiser(g, cfg)
+    stats = _DensifyStats(3)
+    stats.grad_sum[:] = torch.tensor([2.0, 3.0, 1.0])  # all hot; Gaussian 1 hottest, then 0
+    stats.count[:] = 1
+    densify_and_prune(opt, stats, cfg, extent=1.0, step=1, generator=torch.Generator().manual_seed(0))
+    out = opt.gaussians.means.detach()
+    assert len(out) == 3 + len(cloned)
+    assert [round(x) for x in out[3:, 0].tolist()] == cloned  # clones are appended in index order
+
+
 def test_prune_needs_both_opacities_low():
     g = Gaussians.from_points(np.eye(3), sh_degree=0, opacity=0.001).with_change(0, opacity=0.5)
     g.change_opacity_logits[0] = logit(0.001)  # Gaussian 0: both low -> pruned

@@ -61,6 +61,11 @@ class TrainConfig:
     sh_degree_start: int = 0
     train_colors: bool = True
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # Densification stops growing the model beyond this count. Once it has limited a round, the
+    # oversized-Gaussian pruning (screen > max_screen_size, world > max_world_size x extent) stops:
+    # it relies on regrowth to replace what it removes, and a capped model cannot regrow (3DGS_ref,
+    # Cantina, 120x68, budget 8160 Gaussians: 28.0 dB on the training views at step 2900, then 20.3 dB
+    # at step 5000 with that pruning, 28.8 dB without; benchmarks/results/budget_pruning.md).
     max_gaussians: int | None = None
     seed: int = 0
     backend: str = "auto"
@@ -211,16 +216,29 @@ def _within_budget(hot: torch.Tensor, grads: torch.Tensor, room: int) -> torch.T
 
 
 def densify_and_prune(
-    opt: _Optimiser, stats: _DensifyStats, config: TrainConfig, extent: float, step: int, generator: torch.Generator
-) -> None:
-    """Clone small / split large high-gradient Gaussians, then prune transparent and oversized ones."""
+    opt: _Optimiser, stats: _DensifyStats, config: TrainConfig, extent: float, step: int, generator: torch.Generator,
+    *, prune_oversized: bool = True,
+) -> bool:
+    """Clone small / split large high-gradient Gaussians, then prune transparent and oversized ones.
+
+    ``prune_oversized=False`` keeps Gaussians above the screen / world size limits (see
+    ``TrainConfig.max_gaussians``).
+
+    Returns
+    -------
+    bool
+        True when ``config.max_gaussians`` left some high-gradient Gaussians undensified.
+    """
     g = opt.gaussians
     n = len(g)
     grads = torch.nan_to_num(stats.grad_sum / stats.count, nan=0.0)
     max_scale = g.scales.detach().max(dim=1).values
     hot = grads >= config.densify_grad_threshold
+    capped = False
     if config.max_gaussians is not None:
-        hot = _within_budget(hot, grads, config.max_gaussians - n)
+        limited = _within_budget(hot, grads, config.max_gaussians - n)
+        capped = bool((limited != hot).any())
+        hot = limited
     small = max_scale <= config.percent_dense * extent
     clone, split = hot & small, hot & ~small
     if bool(clone.any() | split.any()):
@@ -234,11 +252,12 @@ def densify_and_prune(
     prune = g.opacities.detach() < config.prune_opacity
     if g.has_change:
         prune &= torch.sigmoid(g.change_opacity_logits.detach()) < config.prune_opacity
-    if step > config.opacity_reset_every:
+    if step > config.opacity_reset_every and prune_oversized:
         prune |= stats.max_radius > config.max_screen_size
         prune |= g.scales.detach().max(dim=1).values > config.max_world_size * extent
     if bool(prune.any()) and not bool(prune.all()):
         opt.rebuild(torch.nonzero(~prune)[:, 0])
+    return capped
 
 
 def reset_opacities(opt: _Optimiser, ceiling: float = 0.01) -> None:
@@ -342,6 +361,7 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
     densify = config.densify and config.train_colors
     sh_degree = min(config.sh_degree_start, config.max_sh_degree) if config.train_colors else config.max_sh_degree
     result = FitResult(gaussians)
+    budget_bound = False  # has max_gaussians limited a densification round yet?
     order: list[int] = []
     label = progress if isinstance(progress, str) else "fit"
     bar = tqdm(range(1, config.iterations + 1), desc=label, disable=not progress, dynamic_ncols=True, leave=False)
@@ -380,7 +400,8 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
 
         if densify and step < config.densify_until:
             if step > config.densify_from and step % config.densify_every == 0:
-                densify_and_prune(opt, stats, config, extent, step, generator)
+                budget_bound |= densify_and_prune(opt, stats, config, extent, step, generator,
+                                                  prune_oversized=not budget_bound)
                 stats = _DensifyStats(len(opt.gaussians))
             # 3DGS saves the final model before its reset would apply, so a reset on the last step is void.
             if step % config.opacity_reset_every == 0 and step < config.iterations:

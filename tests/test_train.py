@@ -105,6 +105,21 @@ def test_budget_densifies_the_highest_gradients_that_fit(budget, cloned):
     assert [round(x) for x in out[3:, 0].tolist()] == cloned  # clones are appended in index order
 
 
+def test_oversized_pruning_can_be_switched_off():
+    """After the first opacity reset, screen/world-oversized Gaussians are pruned unless told not to."""
+    points = np.stack([np.arange(3.0), np.zeros(3), np.zeros(3)], 1)
+    g = Gaussians.from_points(points, sh_degree=0, opacity=0.5)
+    g.log_scales[:] = np.log(0.001)
+    g.log_scales[1] = np.log(5.0)  # Gaussian 1: larger than 0.1 x extent
+    cfg = TrainConfig(densify_grad_threshold=1.0)
+    late = cfg.opacity_reset_every + 100
+    for prune_oversized, count in ((True, 2), (False, 3)):
+        opt = _one_step_optimiser(g, cfg)
+        densify_and_prune(opt, _DensifyStats(3), cfg, extent=1.0, step=late, generator=torch.Generator(),
+                          prune_oversized=prune_oversized)
+        assert len(opt.gaussians) == count
+
+
 def test_prune_needs_both_opacities_low():
     g = Gaussians.from_points(np.eye(3), sh_degree=0, opacity=0.001).with_change(0, opacity=0.5)
     g.change_opacity_logits[0] = logit(0.001)  # Gaussian 0: both low -> pruned

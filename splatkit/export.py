@@ -149,7 +149,7 @@ def heatmap_gaussians(g: Gaussians, *, cmap: str = "inferno", threshold: float =
     cmap : str
         Matplotlib colour map applied to ``clip(c̃, 0, 1)``.
     threshold : float
-        Gaussians with ``c̃ >= threshold`` are shown as changed.
+        Gaussians with ``c̃ > threshold`` are shown as changed.
     dim : float
         Factor on the opacity of the other Gaussians.
 
@@ -158,7 +158,7 @@ def heatmap_gaussians(g: Gaussians, *, cmap: str = "inferno", threshold: float =
     Gaussians
         ``sh_dc`` encodes the colour-map colour (``SH_C0 * f_dc + 0.5 = cmap(c̃)``), ``sh_rest`` is
         zero (same degree, so viewers show the colour from every direction), change channels
-        are kept. Opacity: changed Gaussians (``c̃ >= threshold``) take the change opacity α̃ (the
+        are kept. Opacity: changed Gaussians (``c̃ > threshold``) take the change opacity α̃ (the
         opacity the change rendering of MV-3DCD uses); the others keep ``dim`` times their
         original opacity, so the scene stays visible as a dark, translucent context through
         which the changed regions are seen (``dim=1`` keeps it opaque, ``dim=0`` hides it).
@@ -167,7 +167,7 @@ def heatmap_gaussians(g: Gaussians, *, cmap: str = "inferno", threshold: float =
         raise ValueError(f"dim must be in [0, 1], got {dim}")
     values = change_values(g)
     rgb = torch.from_numpy(colormap_rgb(values, cmap)).to(g.sh_dc)
-    changed = torch.from_numpy(values >= threshold).to(g.device)
+    changed = torch.from_numpy(values > threshold).to(g.device)
     dimmed = torch.logit(torch.clamp(dim * g.opacities.detach(), 1e-6, 1 - 1e-6))
     opacity = torch.where(changed, g.change_opacity_logits.detach(), dimmed)
     rest = torch.zeros_like(g.sh_rest)
@@ -187,7 +187,7 @@ def change_pointcloud(g: Gaussians, *, cmap: str = "inferno", threshold: float |
     Parameters
     ----------
     threshold : float, optional
-        Keep only Gaussians with ``c̃ >= threshold`` (all when None).
+        Keep only Gaussians with ``c̃ > threshold`` (all when None).
 
     Returns
     -------
@@ -202,7 +202,7 @@ def change_pointcloud(g: Gaussians, *, cmap: str = "inferno", threshold: float |
     import open3d as o3d
 
     values = change_values(g)
-    keep = np.ones(len(values), bool) if threshold is None else values >= threshold
+    keep = np.ones(len(values), bool) if threshold is None else values > threshold
     if not keep.any():
         detail = "the model has no Gaussians" if len(values) == 0 else (
             f"no Gaussian has change >= {threshold} (max {values.max():.3g}); lower --threshold")
@@ -340,8 +340,12 @@ def oriented_box(points: np.ndarray, pad: float = 0.0) -> tuple[np.ndarray, np.n
 
 
 def changed_mask(g: Gaussians, threshold: float = 0.5, min_change_opacity: float = 0.1) -> np.ndarray:
-    """(N,) bool: ``c̃ >= threshold`` and ``α̃ >= min_change_opacity``; ValueError without change channels."""
-    return (change_values(g) >= threshold) & (change_opacities(g) >= min_change_opacity)
+    """(N,) bool: ``c̃ > threshold`` and ``α̃ >= min_change_opacity``; ValueError without change channels.
+
+    Strict in c̃: a Gaussian that no view trained keeps its initial c̃ = 0.5 (and α̃ = 0.1), which
+    is undecided, not changed.
+    """
+    return (change_values(g) > threshold) & (change_opacities(g) >= min_change_opacity)
 
 
 def change_instances(g: Gaussians, *, threshold: float = 0.5, min_change_opacity: float = 0.1,
@@ -353,7 +357,7 @@ def change_instances(g: Gaussians, *, threshold: float = 0.5, min_change_opacity
     g : Gaussians
         A change-aware model.
     threshold : float
-        A Gaussian is changed when ``c̃ >= threshold`` ...
+        A Gaussian is changed when ``c̃ > threshold`` ...
     min_change_opacity : float
         ... and ``α̃ >= min_change_opacity`` (near-transparent change Gaussians contribute nothing
         to the rendered change).

@@ -568,7 +568,9 @@ def add_arguments(parser) -> None:
     from splatkit.commands.detect import add_detect_options
 
     parser.add_argument("--suite", default="datasets/synth-paslcd", help="suite root (default: %(default)s)")
-    parser.add_argument("--out", default="benchmarks/results/sfm", help="output root (default: %(default)s)")
+    parser.add_argument("--out", default="runs/sfm",
+                        help="output root: registered instances and runs go here, the tables to OUT/sfm*.md/json "
+                             "(default: %(default)s)")
     parser.add_argument("--instances", nargs="*", default=None, help="Scene/Instance_k names (default: all)")
     parser.add_argument("--matcher", default="exhaustive", choices=["exhaustive", "sequential", "vocabtree"])
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL",

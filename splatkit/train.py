@@ -236,9 +236,9 @@ def densify_and_prune(
     hot = grads >= config.densify_grad_threshold
     capped = False
     if config.max_gaussians is not None:
-        limited = _within_budget(hot, grads, config.max_gaussians - n)
-        capped = bool((limited != hot).any())
-        hot = limited
+        room = config.max_gaussians - n
+        capped = int(hot.sum()) > room
+        hot = _within_budget(hot, grads, room)
     small = max_scale <= config.percent_dense * extent
     clone, split = hot & small, hot & ~small
     if bool(clone.any() | split.any()):

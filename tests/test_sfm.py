@@ -74,6 +74,16 @@ def registered(raw_capture, tmp_path_factory):
     return out
 
 
+def _pose_errors(instance_dir: Path, registered_dir: Path) -> tuple[float, float]:
+    """Median rotation error (deg) and median centre error (fraction of the extent) after Sim(3) alignment."""
+    truth = read_model(instance_dir / "sparse" / "0").cameras
+    est = read_model(registered_dir / "sparse" / "0").cameras
+    assert sorted(c.name for c in est) == sorted(c.name for c in truth)
+    _, _, _, errors = align_to_reference(est, truth)
+    rot = np.median([e["rotation_deg"] for e in errors.values()])
+    return rot, np.median([e["center"] for e in errors.values()]) / camera_extent(truth)
+
+
 def test_all_images_register_and_poses_match_truth(raw_capture, registered):
     inst, _, _ = raw_capture
     report = json.loads((registered / "registration.json").read_text())
@@ -82,14 +92,51 @@ def test_all_images_register_and_poses_match_truth(raw_capture, registered):
         r["registered"] and r["n_inliers"] >= 30 and r["reprojection_error"] < 1.0 for r in report["images"]
     )
     assert report["reference_drift"] < 1e-9  # the inference images did not move the reference
-    truth = read_model(inst / "sparse" / "0").cameras
-    est = read_model(registered / "sparse" / "0").cameras
-    assert sorted(c.name for c in est) == sorted(c.name for c in truth)
-    _, _, _, errors = align_to_reference(est, truth)
-    rot = np.median([e["rotation_deg"] for e in errors.values()])
-    centre = np.median([e["center"] for e in errors.values()]) / camera_extent(truth)
+    rot, centre = _pose_errors(inst, registered)
     assert rot < 1.0, f"median rotation error {rot:.2f} deg"
     assert centre < 0.02, f"median centre error {100 * centre:.2f}% of the extent"
+
+
+def test_auto_mapper_keeps_the_better_reference_model(registered):
+    mapping = json.loads((registered / "registration.json").read_text())["reference_mapping"]
+    tried = {k: v for k, v in mapping.items() if k != "chosen"}
+    assert set(tried) == {"incremental", "global"} and all(v["registered"] == 16 for v in tried.values())
+    best = min(tried, key=lambda k: (-tried[k]["registered"], tried[k]["reprojection_error_px"]))
+    assert mapping["chosen"] == best
+
+
+@pytest.mark.parametrize("mapper", ["incremental", "global"])
+def test_each_mapper_alone_matches_truth(raw_capture, tmp_path, mapper):
+    inst, ref, inf = raw_capture
+    register(ref, inf, tmp_path / "out", mapper=mapper, progress=False, num_threads=2)
+    mapping = json.loads((tmp_path / "out" / "registration.json").read_text())["reference_mapping"]
+    assert mapping["chosen"] == mapper and set(mapping) == {mapper, "chosen"}
+    rot, centre = _pose_errors(inst, tmp_path / "out")
+    assert rot < 1.0 and centre < 0.02, f"{mapper}: {rot:.2f} deg, {100 * centre:.2f}% of the extent"
+
+
+def test_model_rank_prefers_more_images_then_lower_error():
+    from splatkit.sfm.stages import _model_rank
+
+    class Model:
+        def __init__(self, n, err):
+            self.n, self.err = n, err
+
+        def num_reg_images(self):
+            return self.n
+
+        def compute_mean_reprojection_error(self):
+            return self.err
+
+    models = {"a": Model(30, 0.1), "b": Model(40, 0.5), "c": Model(40, 0.3)}
+    assert min(models, key=lambda k: _model_rank(models[k])) == "c"
+
+
+def test_unknown_mapper_fails_before_any_work(raw_capture, tmp_path):
+    _, ref, inf = raw_capture
+    with pytest.raises(ValueError, match="unknown mapper 'sparse'.*auto, incremental, global"):
+        register(ref, inf, tmp_path / "out", mapper="sparse", progress=False)
+    assert not (tmp_path / "out").exists()
 
 
 def test_output_is_a_paslcd_instance(registered):

@@ -123,7 +123,7 @@ def handler(args) -> int:
         from splatkit.sfm import register
 
         result = register(args.ref_images, args.inf_images, out / "instance", matcher=args.matcher,
-                          progress=not args.quiet)
+                          mapper=args.mapper, progress=not args.quiet)
         skipped = result.unregistered("inference")
         if skipped:
             print(f"warning: {len(skipped)} inference image(s) did not register and are skipped: "
@@ -149,6 +149,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--ref-images", help="raw reference photos (instead of INSTANCE): registered with pycolmap")
     p.add_argument("--inf-images", help="raw inference photos (with --ref-images)")
     p.add_argument("--matcher", default="exhaustive", choices=["exhaustive", "sequential", "vocabtree"])
+    p.add_argument("--mapper", default="auto", choices=["auto", "incremental", "global"],
+                   help="reference reconstruction with --ref-images (see splatkit register --help)")
     p.add_argument("--skip-unposed", action="store_true",
                    help="skip images without a pose in the model (reported) instead of failing")
     add_detect_options(p)

@@ -25,6 +25,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="image pairs to match (default: %(default)s; sequential for videos, vocabtree for 300+ images)",
     )
     p.add_argument(
+        "--mapper",
+        choices=["auto", "incremental", "global"],
+        default="auto",
+        help="reference reconstruction: COLMAP's incremental or global (GLOMAP) mapper, or auto (default): both, "
+        "keeping the model with more registered images, then the lower reprojection error",
+    )
+    p.add_argument(
         "--vocab-tree", default=None, help="COLMAP vocabulary tree file (needed by --matcher vocabtree)"
     )
     p.add_argument(
@@ -61,6 +68,7 @@ def handler(args) -> int:
         args.inf_images,
         args.out,
         matcher=args.matcher,
+        mapper=args.mapper,
         camera_model=args.camera_model,
         single_camera=args.single_camera,
         progress=not args.no_progress,

@@ -8,7 +8,9 @@ exactly that with pycolmap (>= 4):
 1. stage the images under their instance names (inference names contain ``test``),
 2. SIFT extraction (CPU) and matching of *all* images in one database
    (exhaustive | sequential | vocabtree),
-3. incremental mapping restricted to the reference images,
+3. mapping restricted to the reference images: incremental and global SfM (``mapper="auto"``), the
+   model with more registered images and then the lower reprojection error kept (incremental SfM can
+   bend around a 360-degree loop it fails to close; global SfM can be worse on front-facing captures),
 4. a second incremental-mapping pass started from that model with ``fix_existing_frames`` and the
    reference cameras held constant: inference images get registered (PnP + bundle adjustment of
    their own poses) but cannot move a reference pose or intrinsic,
@@ -30,6 +32,7 @@ from .align import align_to_reference
 from .inputs import _check_single_camera, _image_sizes, _list_images, instance_names
 from .report import ImageReport, RegistrationResult, _check_outcome, _say, _summarise, _write_report
 from .stages import (
+    MAPPERS,
     MATCHERS,
     _extract,
     _map_reference,
@@ -44,6 +47,7 @@ from .stages import (
 )
 
 __all__ = [
+    "MAPPERS",
     "MATCHERS",
     "ImageReport",
     "RegistrationResult",
@@ -59,6 +63,7 @@ def register(
     out,
     *,
     matcher: str = "exhaustive",
+    mapper: str = "auto",
     camera_model: str = "SIMPLE_RADIAL",
     single_camera: bool = False,
     progress: bool = True,
@@ -80,6 +85,9 @@ def register(
         Instance folder to create (``images/``, ``sparse/0/`` PINHOLE, ``registration.json``).
     matcher : {"exhaustive", "sequential", "vocabtree"}
         Pair selection (vocabtree needs ``vocab_tree``, a COLMAP vocabulary tree file).
+    mapper : {"auto", "incremental", "global"}
+        Reference reconstruction: COLMAP's incremental mapper, its global mapper (GLOMAP), or both with
+        the better model kept (more registered images, then lower mean reprojection error).
     camera_model : str
         COLMAP model estimated before undistortion (``SIMPLE_RADIAL``, ``OPENCV``, ``PINHOLE`` ...).
     single_camera : bool
@@ -93,7 +101,8 @@ def register(
     seed : int
         RANSAC / mapper seed, for repeatable runs.
     mapper_tries : int
-        Reference mapping attempts (seeds ``seed, seed + 1, ...``) while some reference image is unregistered.
+        Incremental reference mapping attempts (seeds ``seed, seed + 1, ...``) while some reference image is
+        unregistered.
     keep_size : bool
         Undistorted images keep the input size (else COLMAP crops to valid pixels).
     overwrite : bool
@@ -116,6 +125,8 @@ def register(
     out = Path(out)
     if matcher not in MATCHERS:
         raise ValueError(f"unknown matcher {matcher!r}; choose one of {', '.join(MATCHERS)}")
+    if mapper not in MAPPERS:
+        raise ValueError(f"unknown mapper {mapper!r}; choose one of {', '.join(MAPPERS)}")
     if matcher == "vocabtree" and not (vocab_tree and Path(vocab_tree).is_file()):
         # checked again by the matcher; here so a long extraction is not wasted first
         raise FileNotFoundError(
@@ -160,11 +171,12 @@ def register(
             _match(db, work, matcher, ref, inf, num_threads=num_threads, vocab_tree=vocab_tree)
             timings["match"] = time.perf_counter() - t
             t = time.perf_counter()
-            ref_rec, ref_dir = _map_reference(
+            ref_rec, ref_dir, mapping = _map_reference(
                 db,
                 staged,
                 work,
                 ref,
+                mapper=mapper,
                 num_threads=num_threads,
                 seed=seed,
                 tries=mapper_tries,
@@ -200,8 +212,10 @@ def register(
             drift,
             timings,
             matcher=matcher,
+            mapper=mapper,
             camera_model=camera_model,
             single_camera=single_camera,
+            reference_mapping=mapping,
         )
         _replace_dir(inst, out)
     finally:

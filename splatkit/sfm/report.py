@@ -84,11 +84,13 @@ def _check_outcome(reports: list[ImageReport]) -> None:
         )
 
 
-def _write_report(path: Path, reports, n_points, n_pruned, drift, timings, **settings) -> None:
+def _write_report(path: Path, reports, n_points, n_pruned, drift, timings, reference_mapping=None,
+                  **settings) -> None:
     doc = {
-        "strategy": "reference-only incremental mapping, then inference registration with fixed reference "
-        "frames and cameras (pycolmap incremental_mapping, fix_existing_frames)",
+        "strategy": "reference-only mapping (incremental and/or global, see reference_mapping), then inference "
+        "registration with fixed reference frames and cameras (pycolmap incremental_mapping, fix_existing_frames)",
         "settings": settings,
+        "reference_mapping": reference_mapping,
         "n_points": n_points,
         "n_points_dropped_inference_only": n_pruned,
         "reference_drift": drift,

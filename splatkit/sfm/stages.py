@@ -12,6 +12,8 @@ import numpy as np
 from .report import ImageReport, _say
 
 MATCHERS = ("exhaustive", "sequential", "vocabtree")
+#: Reference mappers; ``auto`` runs both and keeps the better model (:func:`_model_rank`).
+MAPPERS = ("auto", "incremental", "global")
 
 #: Minimum reference observations for a 3D point to be kept in the final model.
 MIN_REF_OBSERVATIONS = 2
@@ -175,25 +177,16 @@ def _best_match(name: str, targets: set[str], inliers: dict[tuple[str, str], int
     return max((n for (a, b), n in inliers.items() if a == name and b in targets), default=0)
 
 
-def _map_reference(
-    db: Path,
-    images: Path,
-    work: Path,
-    ref: list[str],
-    *,
-    num_threads: int,
-    seed: int,
-    tries: int,
-    progress: bool,
-):
-    """Incremental mapping of the reference images only; the best of ``tries`` seeds.
+def _map_incremental(db: Path, images: Path, work: Path, ref: list[str], *, num_threads: int, seed: int,
+                     tries: int, progress: bool):
+    """Incremental mapping of the reference images only; the best of ``tries`` seeds (None if none).
 
     Incremental SfM on a few small images depends on the initial pair RANSAC picks, so a model that
     misses reference images is retried with the next seed (stopping as soon as all register).
     """
     import pycolmap
 
-    best, best_dir = None, None
+    best = None
     for k in range(tries):
         out = work / f"sparse_ref_{k}"
         out.mkdir()
@@ -201,19 +194,76 @@ def _map_reference(
 
         def on_image(count=count, k=k):
             count[0] += 1
-            _say(progress, f"mapping reference (try {k + 1}): {count[0] + 1}/{len(ref)} images registered")
+            _say(progress, f"mapping reference (incremental, try {k + 1}): {count[0] + 1}/{len(ref)} images registered")
 
         recs = pycolmap.incremental_mapping(
             db, images, out, _mapper_options(ref, num_threads, seed + k), next_image_callback=on_image
         )
         rec = max(recs.values(), key=lambda r: r.num_reg_images(), default=None)
         if rec is not None and (best is None or rec.num_reg_images() > best.num_reg_images()):
-            best, best_dir = rec, out / "best"
-            best_dir.mkdir()
-            rec.write(best_dir)
+            best = rec
         if best is not None and best.num_reg_images() == len(ref):
             break
-    if best is None or best.num_reg_images() < 2:
+    return best
+
+
+def _map_global(db: Path, images: Path, work: Path, ref: list[str], *, num_threads: int, seed: int, progress: bool):
+    """Global SfM (GLOMAP in COLMAP: rotation averaging, then global positioning and bundle adjustment) of
+    the reference images only; None when it fails."""
+    import pycolmap
+
+    _say(progress, f"mapping reference (global): {len(ref)} images")
+    out = work / "sparse_ref_global"
+    out.mkdir()
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.image_names = ref
+    opts.num_threads = num_threads
+    opts.random_seed = seed
+    try:
+        recs = pycolmap.global_mapping(db, images, out, opts)
+    except Exception as err:  # noqa: BLE001 - pycolmap raises plain RuntimeErrors; auto mode goes on without it
+        _say(progress, f"global mapping failed: {err}")
+        return None
+    return max(recs.values(), key=lambda r: r.num_reg_images(), default=None)
+
+
+def _model_rank(rec) -> tuple[int, float]:
+    """Sort key, best first: more registered reference images, then lower mean reprojection error.
+
+    Both mappers reach sub-pixel reprojection errors, but an incremental model that bends around a
+    360-degree loop (drift it could not close) fits its own points slightly worse than a global one,
+    and a global model with inconsistent rotations worse than an incremental one: on the synthetic
+    suite this rule picked the mapper with the lower true pose error on every instance checked
+    (``benchmarks/results/sfm_mappers.md``).
+    """
+    return -rec.num_reg_images(), float(rec.compute_mean_reprojection_error())
+
+
+def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper: str = "auto", num_threads: int,
+                   seed: int, tries: int, progress: bool):
+    """Reconstruct the reference images with ``mapper`` (``auto``: both, keep the better by :func:`_model_rank`).
+
+    Returns
+    -------
+    rec : pycolmap.Reconstruction
+    model_dir : Path
+        ``rec`` written to disk (the inference registration continues from it).
+    summary : dict
+        Per mapper tried: registered images and mean reprojection error (px), and which was chosen.
+    """
+    if mapper not in MAPPERS:
+        raise ValueError(f"unknown mapper {mapper!r}; choose one of {', '.join(MAPPERS)}")
+    models = {}
+    if mapper in ("auto", "incremental"):
+        models["incremental"] = _map_incremental(db, images, work, ref, num_threads=num_threads, seed=seed,
+                                                 tries=tries, progress=progress)
+    if mapper in ("auto", "global"):
+        models["global"] = _map_global(db, images, work, ref, num_threads=num_threads, seed=seed, progress=progress)
+    usable = {k: r for k, r in models.items() if r is not None and r.num_reg_images() >= 2}
+    summary = {k: None if r is None else {"registered": r.num_reg_images(),
+                                          "reprojection_error_px": round(float(r.compute_mean_reprojection_error()), 4)}
+               for k, r in models.items()}
+    if not usable:
         inliers = _verified_inliers(db)
         pairs = sorted(
             {tuple(sorted(k)) for k, n in inliers.items() if k[0] in ref and k[1] in ref and n >= 30}
@@ -226,7 +276,17 @@ def _map_reference(
             "(each scene point in 3+ photos), textured surfaces, sideways camera motion rather than rotation on "
             "the spot, and sharp images; add more reference photos"
         )
-    return best, best_dir
+    chosen = min(usable, key=lambda k: _model_rank(usable[k]))
+    summary["chosen"] = chosen
+    if len(usable) > 1:
+        _say(progress, "reference models: " + ", ".join(
+            f"{k} {v['registered']}/{len(ref)} images, {v['reprojection_error_px']:.3f} px"
+            for k, v in summary.items() if isinstance(v, dict)) + f" -> {chosen}")
+    rec = usable[chosen]
+    model_dir = work / "sparse_ref_best"
+    model_dir.mkdir()
+    rec.write(model_dir)
+    return rec, model_dir, summary
 
 
 def _register_inference(

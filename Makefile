@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.splatkit-installed
 
-.PHONY: env demo test lint lab bench clean
+.PHONY: env demo test lint lab notebooks bench clean
 
 env: $(STAMP)
 
@@ -21,10 +21,15 @@ test: env
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 lint: env
-	$(BIN)/ruff check splatkit tests notebooks/make_notebooks.py
+	$(BIN)/ruff check splatkit tests notebooks/make_notebooks.py benchmarks/scripts
 
 lab: env
 	$(BIN)/jupyter lab --notebook-dir=notebooks
+
+# Every notebook in full mode (figures to figures/, executed copies to notebooks/executed/). Starts from
+# the runs of the README's suite benchmark in runs/suite_ds2 when they exist (SPLATKIT_SUITE_RUNS).
+notebooks: env
+	MPLBACKEND=agg $(BIN)/python notebooks/make_notebooks.py --execute notebooks/executed
 
 bench: env
 	$(BIN)/splatkit bench raster --json benchmarks/results/raster.json

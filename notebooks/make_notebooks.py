@@ -2,6 +2,7 @@
 
     python notebooks/make_notebooks.py          # rewrite every notebook
     python notebooks/make_notebooks.py --check  # exit 1 when a committed notebook differs
+    python notebooks/make_notebooks.py --execute notebooks/executed [NAME ...]  # full-mode run, with outputs
 
 Each notebook: a title saying what it reproduces, a banner cell (dataset and mode), calls into
 splatkit (no method logic here), one "paper vs ours" table and one figure. ``SPLATKIT_SMOKE=1``
@@ -85,8 +86,10 @@ nb.save_figure(fig, s)"""),
 notebook("02_pairwise_scd", "Pair-wise scene change detection, lifted by Change-3DGS", "Table 4", [
     ("md", "Per-view masks against the same masks lifted into 3D by Change-3DGS (`--masks external:DIR`). "
            "The external method is read from `datasets/external/CYWS-2D/<Scene>/<Instance>/` when present; "
-           "otherwise the per-view Feature Diff masks stand in for it (said in the `label` column)."),
-    ("code", """runs, _ = nb.run_suite(s)
+           "otherwise the per-view Feature Diff masks stand in for it (said in the `label` column). Full mode on the "
+           "synthetic suite lifts the Instance_1 runs (10 scenes; one more change stage each, ~1 min on 2 cores)."),
+    ("code", """PATTERN = "*" if s.smoke or s.real else "*/Instance_1"
+runs, _ = nb.run_suite(s, pattern=PATTERN)
 rows = pd.DataFrame([r for run in runs for r in nb.pairwise_rows(s, run)])
 display(rows)"""),
     ("code", """ours = rows.groupby(["masks", "lifted"], as_index=False)[["miou", "mf1"]].mean()
@@ -127,10 +130,12 @@ nb.save_figure(fig, s)"""),
 ])
 
 notebook("04_ablation_sh_degree", "Ablation: SH degree of the change value", "Table 5 (SH degree 0..3)", [
-    ("md", "Indoor scenes as in the paper (every instance in smoke mode). Smoke mode skips the augmentation "
+    ("md", "Indoor scenes as in the paper (every instance in smoke mode); full mode on the synthetic suite uses "
+           "their Instance_1 (three more change + augmentation runs per instance). Smoke mode skips the augmentation "
            "stage to stay fast, so its rows are Change-3DGS +alpha."),
     ("code", """INDOOR = paper.LIMITED_VIEWS["scenes"]
-dirs = [d for d in nb.instance_dirs(s) if s.smoke or d.parent.name in INDOOR][: 1 if s.smoke else None]
+dirs = [d for d in nb.instance_dirs(s) if s.smoke or (d.parent.name in INDOOR and (s.real or d.name == "Instance_1"))]
+dirs = dirs[: 1 if s.smoke else None]
 rows = []
 for d in dirs:
     for degree in range(4):
@@ -147,7 +152,8 @@ nb.save_figure(fig, s)"""),
 ])
 
 notebook("05_ablation_modules", "Ablation: the modules of the method", "Table 6", [
-    ("code", """dirs = nb.instance_dirs(s)
+    ("md", "Full mode on the synthetic suite: the Instance_1 runs (F only and S only are one change stage each)."),
+    ("code", """dirs = nb.instance_dirs(s, "*" if s.smoke or s.real else "*/Instance_1")
 rows = []
 for d in dirs:
     for component, (masks, aug, alpha, method) in paper.ABLATION_RUNS.items():
@@ -284,8 +290,9 @@ instances = export.change_instances(g)
 export.export_instances(instances, out / "instances.json", out / "instances_boxes.ply")
 print({k: str(v) for k, v in paths.items()}, f"{len(instances)} change instance(s)")"""),
     ("code", """scene_json = run.instance.root / "scene.json"
-if scene_json.is_file():
-    m = export.match_instances(instances, export.true_change_boxes(scene_json))
+true_boxes = export.true_change_boxes(scene_json) if scene_json.is_file() else None
+if true_boxes is not None:
+    m = export.match_instances(instances, true_boxes)
     display(pd.DataFrame([{k: m[k] for k in ("n_instances", "n_true", "precision", "recall", "f1")}]))
 ours = run.table.replace({"method": {paper.OURS: "Ours"}})
 display(nb.paper_vs_ours(paper.table3_paslcd().query("scene == 'Average'"), ours, on="method"))"""),
@@ -294,6 +301,9 @@ rgb, _, _ = render_views(g, cams)
 heat, _, _ = render_views(export.heatmap_gaussians(g), cams)
 fig = nb.show_grid([[a, b] for a, b in zip(rgb, heat)], columns=["model (RGB)", "heatmap splat"])
 nb.save_figure(fig, s)"""),
+    ("md", "The point cloud and the instance boxes as a viewer shows them, read back from the exported PLY files:"),
+    ("code", """fig = nb.pointcloud_figure(paths["pointcloud"], out / "instances_boxes.ply", true_boxes)
+nb.save_figure(fig, s, "_pointcloud")"""),
 ])
 
 
@@ -310,11 +320,41 @@ def build(name: str) -> nbformat.NotebookNode:
     return nb
 
 
+def execute(names: list[str], out: Path, timeout: int = 4 * 3600) -> None:
+    """Run notebooks ``names`` top to bottom in this interpreter's kernel and write them, with their outputs,
+    to ``out/<name>.ipynb`` (full mode unless ``SPLATKIT_SMOKE`` is set; figures go to ``figures/``)."""
+    import time
+
+    import nbclient
+    from jupyter_client.manager import KernelManager
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        km = KernelManager(kernel_name="python3")
+        km.kernel_cmd = [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"]
+        nb = build(name)
+        start = time.perf_counter()
+        print(f"[{name}] running ...", flush=True)
+        nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3", km=km,
+                                resources={"metadata": {"path": str(HERE)}}).execute()
+        (out / f"{name}.ipynb").write_text(nbformat.writes(nb) + "\n")
+        print(f"[{name}] done in {time.perf_counter() - start:.0f} s -> {out / f'{name}.ipynb'}", flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--check", action="store_true", help="fail when a notebook on disk differs")
     p.add_argument("--out", default=str(HERE), help="folder to write (default: this one)")
+    p.add_argument("--execute", metavar="DIR",
+                   help="run the notebooks (all, or NAMES) and write them with their outputs to DIR")
+    p.add_argument("names", nargs="*", help="notebooks to --execute (default: all)")
     args = p.parse_args(argv)
+    if args.execute:
+        unknown = sorted(set(args.names) - set(NOTEBOOKS))
+        if unknown:
+            p.error(f"unknown notebooks {unknown}; known: {', '.join(NOTEBOOKS)}")
+        execute(args.names or list(NOTEBOOKS), Path(args.execute))
+        return 0
     stale = []
     for name in NOTEBOOKS:
         path = Path(args.out) / f"{name}.ipynb"

@@ -336,6 +336,14 @@ class _StageCache:
         return json.loads(stamp.read_text()).get("seconds") if stamp.is_file() else None
 
 
+def _save_array(path: Path, array: np.ndarray) -> None:
+    """``np.save`` through a temporary file: a stage file is replaced, never written into (seeded caches
+    share files by hard link, and an interrupted run must not leave half a file)."""
+    tmp = path.with_name(path.stem + ".tmp.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
 def _save_masks(path: Path, masks: CandidateMasks) -> None:
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez_compressed(tmp, **{k: getattr(masks, k) for k in ("feature_diff", "feature", "structure", "combined")})
@@ -415,7 +423,7 @@ class Pipeline:
 
         def candidates():
             rendered, _, masks = inference_candidates(g_ref, inst, cfg, self.extractor)
-            np.save(c / "rendered_inference.npy", rendered)
+            _save_array(c / "rendered_inference.npy", rendered)
             _save_masks(c / "inference_masks.npz", masks)
             return rendered, masks
 

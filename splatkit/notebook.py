@@ -13,6 +13,14 @@ Environment variables
     tests point every notebook at one folder so they share one cached tiny run.
 ``SPLATKIT_ITERATIONS=REF,CHANGE,AUG``
     Iterations of the full-mode runs (default :data:`FULL_ITERATIONS`; the paper's are 7000,3000,3000).
+``SPLATKIT_SUITE_RUNS=DIR``
+    A ``splatkit bench suite`` output made with the full-mode settings (default ``<repo>/runs/suite_ds2``,
+    the README's suite command). Full-mode runs start from its stage caches (hard links), so the notebooks
+    do not retrain what the benchmark trained; ``none`` turns this off.
+
+Full mode on the synthetic suite uses the suite benchmark's settings (:data:`FULL_ITERATIONS`,
+:data:`FULL_DOWNSCALE`, :data:`FULL_MAX_GAUSSIANS`): the paper's iteration counts would take about 16 min
+per instance and variant on a 2-core CPU (``benchmarks/results/detect_paper_settings.md``).
 """
 
 from __future__ import annotations
@@ -33,8 +41,14 @@ RUNS_ENV = "SPLATKIT_NOTEBOOK_RUNS"
 ITERATIONS_ENV = "SPLATKIT_ITERATIONS"
 #: (reference, change, augmentation) iterations of smoke runs.
 SMOKE_ITERATIONS = (60, 30, 20)
-#: Full-mode default on a CPU: fewer than the paper's 7000 / 3000 / 3000 (override with SPLATKIT_ITERATIONS).
-FULL_ITERATIONS = (2000, 1000, 1000)
+SUITE_RUNS_ENV = "SPLATKIT_SUITE_RUNS"
+#: Full-mode default on a CPU, the suite benchmark's: fewer than the paper's 7000 / 3000 / 3000
+#: (override with SPLATKIT_ITERATIONS).
+FULL_ITERATIONS = (1500, 750, 500)
+#: Image downscale of full-mode runs on the synthetic suite (its images are 240x135: 120x68).
+FULL_DOWNSCALE = 2.0
+#: Gaussian budget of full-mode runs (the suite benchmark's ``--max-gaussians``).
+FULL_MAX_GAUSSIANS = 30000
 PAPER_ITERATIONS = (7000, 3000, 3000)
 #: Real datasets looked for under ``<repo>/datasets``.
 REAL_DATASETS = {"paslcd": "PASLCD", "madreal": "MAD-Real", "changesim": "ChangeSim"}
@@ -63,7 +77,10 @@ class Settings:
     config : DetectConfig
         Base configuration (the paper's method with this mode's iteration counts).
     downscale : float
-        Image downscale of the loader (8 for the real PASLCD, 1 for the synthetic suites).
+        Image downscale of the loader (8 for the real PASLCD; :data:`FULL_DOWNSCALE` for the synthetic
+        suite in full mode, 1 in smoke mode).
+    suite_runs : Path or None
+        Finished ``splatkit bench suite`` runs whose stage caches seed this notebook's runs.
     """
 
     name: str
@@ -75,6 +92,7 @@ class Settings:
     figures: Path
     config: DetectConfig
     downscale: float = 1.0
+    suite_runs: Path | None = None
 
 
 def repo_root(start: str | os.PathLike | None = None) -> Path:
@@ -150,7 +168,8 @@ def settings(name: str, *, dataset: str = "paslcd", env: dict | None = None,
     repo = repo_root(start)
     runs = Path(env.get(RUNS_ENV) or repo / "runs" / "notebooks").resolve()
     ref, chg, aug = iterations(smoke, env)
-    config = DetectConfig(ref_iterations=ref, change_iterations=chg, aug_iterations=aug)
+    config = DetectConfig(ref_iterations=ref, change_iterations=chg, aug_iterations=aug,
+                          max_gaussians="auto" if smoke else FULL_MAX_GAUSSIANS)
     figures = runs / "figures" if smoke else repo / "figures"
     real_dir = repo / "datasets" / REAL_DATASETS[dataset]
     if dataset == "paslcd" and not smoke and _has_instances(real_dir):
@@ -165,11 +184,14 @@ def settings(name: str, *, dataset: str = "paslcd", env: dict | None = None,
             from splatkit.synth import generate_suite
 
             generate_suite("paslcd-like", root, seed=0)
-        label, real, downscale = "synthetic PASLCD-like suite", False, 1.0
+        label, real, downscale = "synthetic PASLCD-like suite", False, FULL_DOWNSCALE
     if dataset != "paslcd" and not real:
         label = f"{label}, converted to the {REAL_DATASETS[dataset]} layout (no real {REAL_DATASETS[dataset]} found)"
+    suite = env.get(SUITE_RUNS_ENV) or repo / "runs" / "suite_ds2"
+    use_suite = not (smoke or real or str(suite).lower() == "none") and Path(suite).is_dir()
+    suite_runs = Path(suite).resolve() if use_suite else None  # runs of the synthetic suite benchmark only
     return Settings(name, smoke, label, root, real, runs / ("smoke" if smoke else "full"), figures, config,
-                    downscale)
+                    downscale, suite_runs)
 
 
 def print_banner(s: Settings, reproduces: str) -> None:
@@ -184,6 +206,10 @@ def print_banner(s: Settings, reproduces: str) -> None:
         f" (paper: {', '.join(map(str, PAPER_ITERATIONS))}); features {c.features}",
         f"runs    : {s.runs}   figures: {s.figures}",
     ]
+    if not s.smoke:
+        lines.insert(4, f"images  : downscale {s.downscale:g}; Gaussian budget {c.max_gaussians}")
+    if s.suite_runs:
+        lines.append(f"seeded  : stage caches of {s.suite_runs} (SPLATKIT_SUITE_RUNS)")
     width = max(map(len, lines))
     print("=" * width, *lines, "=" * width, sep="\n")
 
@@ -236,29 +262,49 @@ def run_instance(s: Settings, instance: Instance | str | os.PathLike, config: De
     if not isinstance(instance, Instance):
         instance = load_instance(instance, s.downscale)
     config = config or s.config
-    run_dir = s.runs / tag / instance.name.replace("/", os.sep)
-    if tag != "base":
-        seed_cache(s.runs / "base" / instance.name.replace("/", os.sep), run_dir)
+    name = instance.name.replace("/", os.sep)
+    run_dir = s.runs / tag / name
+    sources = ([s.runs / "base" / name] if tag != "base" else []) + ([s.suite_runs / name] if s.suite_runs else [])
+    for source in sources:
+        if seed_cache(source, run_dir):
+            break
     result = Pipeline(instance, run_dir, config, progress=progress).run()
     return Run(instance, result, config, evaluate_run(result, instance, config), run_dir)
 
 
-def seed_cache(source: Path, run_dir: Path) -> None:
-    """Copy a finished run's stage cache into a new run folder (once), so a variant reuses the stages it shares.
+def seed_cache(source: Path, run_dir: Path) -> bool:
+    """Give a new run folder a finished run's stage cache (once), so a variant reuses the stages it shares.
 
-    Safe by construction: every stage file is accompanied by a stamp with the key of its inputs, and the
-    pipeline recomputes any stage whose key differs (e.g. another mask kind or other inference views).
+    Files are hard-linked where the file system allows (the pipeline replaces a stage file atomically
+    instead of writing into it, so the source run is never modified) and copied otherwise. Safe by
+    construction: every stage file is accompanied by a stamp with the key of its inputs, and the pipeline
+    recomputes any stage whose key differs (e.g. another mask kind or other inference views).
+
+    Returns
+    -------
+    bool
+        True when ``run_dir`` has a cache afterwards (seeded now or before).
     """
     import shutil
 
     src, dst = Path(source) / "cache", Path(run_dir) / "cache"
-    if not src.is_dir() or dst.exists():
-        return
+    if dst.exists():
+        return True
+    if not src.is_dir():
+        return False
+
+    def link_or_copy(a, b):
+        try:
+            os.link(a, b)
+        except OSError:
+            shutil.copy2(a, b)
+
     tmp = dst.with_name(".cache.seeding")
     shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("*.tmp*"))
     dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("*.tmp*"), copy_function=link_or_copy)
     os.replace(tmp, dst)
+    return True
 
 
 def final_row(run: Run) -> dict:
@@ -553,6 +599,61 @@ def show_grid(rows, *, columns=None, row_labels=None, title: str | None = None, 
     return fig
 
 
+def _box_edges(center, rotation, extent) -> np.ndarray:
+    """(12, 2, 3) end points of the edges of an oriented box."""
+    signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], np.float64)
+    corners = np.asarray(center) + (signs * np.asarray(extent) / 2) @ np.asarray(rotation).T
+    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if np.sum(signs[a] != signs[b]) == 1]
+    return np.stack([[corners[a], corners[b]] for a, b in edges])
+
+
+def pointcloud_figure(pointcloud_ply, lineset_ply, true_boxes=None, *, views=((90, -90), (30, -60)),
+                      max_points: int = 20000, seed: int = 0):
+    """Offscreen "viewer screenshot" of the ``pointcloud`` and ``instances`` exports, read back from their files.
+
+    Parameters
+    ----------
+    pointcloud_ply, lineset_ply : path
+        Files of ``splatkit export --format pointcloud`` / ``instances`` (read with Open3D, as a viewer would).
+    true_boxes : list of dict, optional
+        :func:`splatkit.export.true_change_boxes`, drawn dashed grey.
+    views : sequence of (elevation, azimuth)
+        One matplotlib 3D panel per view, in degrees (default: top-down and oblique).
+    max_points : int
+        Points drawn (a seeded random subset of larger clouds).
+    """
+    import matplotlib.pyplot as plt
+    import open3d as o3d
+
+    cloud = o3d.io.read_point_cloud(str(pointcloud_ply))
+    xyz, rgb = np.asarray(cloud.points), np.asarray(cloud.colors)
+    if len(xyz) > max_points:
+        keep = np.random.default_rng(seed).choice(len(xyz), max_points, replace=False)
+        xyz, rgb = xyz[keep], rgb[keep]
+    lines = o3d.io.read_line_set(str(lineset_ply))
+    ends, colours = np.asarray(lines.points), np.asarray(lines.colors)
+    segments = ends[np.asarray(lines.lines)] if len(lines.lines) else np.zeros((0, 2, 3))
+    fig = plt.figure(figsize=(5.0 * len(views), 4.4))
+    for k, (elev, azim) in enumerate(views):
+        ax = fig.add_subplot(1, len(views), k + 1, projection="3d")
+        ax.scatter(*xyz.T, c=rgb if len(rgb) else None, s=1.5, depthshade=False, linewidths=0)
+        for j, seg in enumerate(segments):
+            ax.plot(*seg.T, color=colours[j] if len(colours) else "cyan", lw=1.2)
+        for box in true_boxes or []:
+            for seg in _box_edges(box["center"], box["rotation"], box["extent"]):
+                ax.plot(*seg.T, color="0.6", lw=0.8, ls="--")
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_axis_off()
+        if len(xyz):  # frame the bulk of the scene, not the few far-away floaters
+            lo, hi = np.percentile(xyz, 1, axis=0), np.percentile(xyz, 99, axis=0)
+            ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1]), ax.set_zlim(lo[2], hi[2])
+            ax.set_box_aspect(np.maximum(hi - lo, 1e-6))
+    fig.suptitle("Gaussian centres coloured by change; change instances (colour) and true boxes (dashed)",
+                 fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
 def save_figure(fig, s: Settings, suffix: str = "") -> Path:
     """Save ``fig`` as ``<s.figures>/<s.name><suffix>.png`` (``figures/`` only in full mode) and return the path."""
     path = s.figures / f"{s.name}{suffix}.png"
@@ -565,10 +666,10 @@ def save_figure(fig, s: Settings, suffix: str = "") -> Path:
 
 
 __all__ = [
-    "FULL_ITERATIONS", "PAPER_ITERATIONS", "QUALITATIVE_COLUMNS", "Run", "SMOKE_ITERATIONS", "Settings",
-    "bar_chart", "change_static_rows", "continuous_scores", "error_overlay", "external_masks", "final_row",
-    "gt_masks", "instance_dirs", "instance_means", "is_smoke", "iterations", "limited_views", "pairwise_rows",
-    "paper_vs_ours", "plot_limited_views", "print_banner", "qualitative_panels", "repo_root", "run_instance",
-    "run_suite", "save_figure", "score", "seed_cache", "settings", "show_grid", "smoke_suite", "unseen_scores",
-    "write_masks",
+    "FULL_DOWNSCALE", "FULL_ITERATIONS", "FULL_MAX_GAUSSIANS", "PAPER_ITERATIONS", "QUALITATIVE_COLUMNS", "Run",
+    "SMOKE_ITERATIONS", "Settings", "bar_chart", "change_static_rows", "continuous_scores", "error_overlay",
+    "external_masks", "final_row", "gt_masks", "instance_dirs", "instance_means", "is_smoke", "iterations",
+    "limited_views", "pairwise_rows", "paper_vs_ours", "plot_limited_views", "pointcloud_figure",
+    "print_banner", "qualitative_panels", "repo_root", "run_instance", "run_suite", "save_figure", "score",
+    "seed_cache", "settings", "show_grid", "smoke_suite", "unseen_scores", "write_masks",
 ]

@@ -99,10 +99,11 @@ def test_all_images_register_and_poses_match_truth(raw_capture, registered):
 
 def test_auto_mapper_keeps_the_better_reference_model(registered):
     mapping = json.loads((registered / "registration.json").read_text())["reference_mapping"]
-    tried = {k: v for k, v in mapping.items() if k != "chosen"}
-    assert set(tried) == {"incremental", "global"} and all(v["registered"] == 16 for v in tried.values())
-    best = min(tried, key=lambda k: (-tried[k]["registered"], tried[k]["reprojection_error_px"]))
-    assert mapping["chosen"] == best
+    tried = {k: mapping[k] for k in ("incremental", "global")}
+    assert all(v["registered"] == 16 and v["reprojection_error_px"] < 1.0 for v in tried.values())
+    assert mapping["chosen"] == "global"  # both registered every reference image: the global model
+    # both are right on the tiny scene (< 1 deg from the truth each), so they agree and nobody is warned
+    assert mapping["disagreement_deg"] < 1.0 and "warning" not in mapping
 
 
 @pytest.mark.parametrize("mapper", ["incremental", "global"])
@@ -115,21 +116,43 @@ def test_each_mapper_alone_matches_truth(raw_capture, tmp_path, mapper):
     assert rot < 1.0 and centre < 0.02, f"{mapper}: {rot:.2f} deg, {100 * centre:.2f}% of the extent"
 
 
-def test_model_rank_prefers_more_images_then_lower_error():
+def test_model_rank_prefers_more_images_then_the_global_model():
     from splatkit.sfm.stages import _model_rank
 
     class Model:
-        def __init__(self, n, err):
-            self.n, self.err = n, err
+        def __init__(self, n):
+            self.n = n
 
         def num_reg_images(self):
             return self.n
 
-        def compute_mean_reprojection_error(self):
-            return self.err
+    assert _model_rank("incremental", Model(40)) < _model_rank("global", Model(39))
+    assert _model_rank("global", Model(40)) < _model_rank("incremental", Model(40))
 
-    models = {"a": Model(30, 0.1), "b": Model(40, 0.5), "c": Model(40, 0.3)}
-    assert min(models, key=lambda k: _model_rank(models[k])) == "c"
+
+def test_disagreement_of_two_models_is_their_rotation_difference():
+    from types import SimpleNamespace
+
+    from splatkit.cameras import Camera
+    from splatkit.sfm.stages import _disagreement_deg
+
+    def model(tilt_deg):
+        """A fake reconstruction: 8 cameras on a circle, each turned by ``tilt_deg`` about its optical axis."""
+        c = np.cos(np.deg2rad(tilt_deg)), np.sin(np.deg2rad(tilt_deg))
+        roll = np.array([[c[0], -c[1], 0], [c[1], c[0], 0], [0, 0, 1]])
+        images, cameras = {}, {1: SimpleNamespace(width=64, height=48,
+                                                  calibration_matrix=lambda: np.array([[50, 0, 32], [0, 50, 24],
+                                                                                       [0, 0, 1.0]]))}
+        for i, a in enumerate(np.linspace(0, 2 * np.pi, 8, endpoint=False)):
+            cam = Camera.look_at([3 * np.cos(a), 3 * np.sin(a), 1.0], [0, 0, 0], width=64, height=48)
+            R = roll @ cam.R
+            pose = SimpleNamespace(rotation=SimpleNamespace(matrix=lambda R=R: R), translation=-R @ cam.center)
+            images[i] = SimpleNamespace(name=f"ref_{i}.png", has_pose=True, camera_id=1,
+                                        cam_from_world=lambda pose=pose: pose)
+        return SimpleNamespace(images=images, cameras=cameras)
+
+    assert _disagreement_deg(model(0.0), model(0.0)) == pytest.approx(0.0, abs=1e-6)
+    assert _disagreement_deg(model(0.0), model(2.0)) == pytest.approx(2.0, abs=1e-6)
 
 
 def test_unknown_mapper_fails_before_any_work(raw_capture, tmp_path):

@@ -29,7 +29,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         choices=["auto", "incremental", "global"],
         default="auto",
         help="reference reconstruction: COLMAP's incremental or global (GLOMAP) mapper, or auto (default): both, "
-        "keeping the model with more registered images, then the lower reprojection error",
+        "keeping the model with more registered reference images, the global one on a tie, and warning when the "
+        "two disagree by more than 1 deg",
     )
     p.add_argument(
         "--vocab-tree", default=None, help="COLMAP vocabulary tree file (needed by --matcher vocabtree)"

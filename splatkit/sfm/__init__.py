@@ -9,8 +9,8 @@ exactly that with pycolmap (>= 4):
 2. SIFT extraction (CPU) and matching of *all* images in one database
    (exhaustive | sequential | vocabtree),
 3. mapping restricted to the reference images: incremental and global SfM (``mapper="auto"``), the
-   model with more registered images and then the lower reprojection error kept (incremental SfM can
-   bend around a 360-degree loop it fails to close; global SfM can be worse on front-facing captures),
+   model with more registered images kept, the global one on a tie (incremental SfM can bend around a
+   360-degree loop it fails to close), and a warning when the two disagree by more than a degree,
 4. a second incremental-mapping pass started from that model with ``fix_existing_frames`` and the
    reference cameras held constant: inference images get registered (PnP + bundle adjustment of
    their own poses) but cannot move a reference pose or intrinsic,
@@ -87,7 +87,8 @@ def register(
         Pair selection (vocabtree needs ``vocab_tree``, a COLMAP vocabulary tree file).
     mapper : {"auto", "incremental", "global"}
         Reference reconstruction: COLMAP's incremental mapper, its global mapper (GLOMAP), or both with
-        the better model kept (more registered images, then lower mean reprojection error).
+        the model with more registered reference images kept, the global one on a tie; their median
+        rotation disagreement is reported (and warned about above one degree) in ``registration.json``.
     camera_model : str
         COLMAP model estimated before undistortion (``SIMPLE_RADIAL``, ``OPENCV``, ``PINHOLE`` ...).
     single_camera : bool

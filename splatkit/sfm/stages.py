@@ -5,15 +5,21 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from ..cameras import Camera
+from .align import align_to_reference
 from .report import ImageReport, _say
 
 MATCHERS = ("exhaustive", "sequential", "vocabtree")
 #: Reference mappers; ``auto`` runs both and keeps the better model (:func:`_model_rank`).
 MAPPERS = ("auto", "incremental", "global")
+#: ``auto`` warns when its two reference models differ by more than this median rotation (deg). Where
+#: both were right on the synthetic suite they agreed within 0.4 deg.
+DISAGREEMENT_WARN_DEG = 1.0
 
 #: Minimum reference observations for a 3D point to be kept in the final model.
 MIN_REF_OBSERVATIONS = 2
@@ -227,21 +233,45 @@ def _map_global(db: Path, images: Path, work: Path, ref: list[str], *, num_threa
     return max(recs.values(), key=lambda r: r.num_reg_images(), default=None)
 
 
-def _model_rank(rec) -> tuple[int, float]:
-    """Sort key, best first: more registered reference images, then lower mean reprojection error.
+def _model_rank(mapper: str, rec) -> tuple[int, int]:
+    """Sort key, best first: more registered reference images, then the global model.
 
-    Both mappers reach sub-pixel reprojection errors, but an incremental model that bends around a
-    360-degree loop (drift it could not close) fits its own points slightly worse than a global one,
-    and a global model with inconsistent rotations worse than an incremental one: on the synthetic
-    suite this rule picked the mapper with the lower true pose error on every instance checked
-    (``benchmarks/results/sfm_mappers.md``).
+    On the synthetic suite (``benchmarks/results/sfm_mappers.md``) the global mapper registered every
+    reference image of 19 of 20 instances, the incremental one of 13; where both registered all, the
+    global model had the lower true rotation error on 8 of 11 instances, while incremental mapping bent
+    around 360-degree loops it failed to close (1.2 deg on Lounge/Instance_1, 50 deg on
+    Lounge/Instance_2). Reprojection errors do not tell them apart: the global pipeline filters its
+    tracks harder, so its error is the lower one on every instance, right or wrong.
     """
-    return -rec.num_reg_images(), float(rec.compute_mean_reprojection_error())
+    return -rec.num_reg_images(), 0 if mapper == "global" else 1
+
+
+def _cameras(rec) -> list[Camera]:
+    """The registered images of a reconstruction as cameras (pose and the pinhole part of the intrinsics)."""
+    out = []
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        cam, pose = rec.cameras[im.camera_id], im.cam_from_world()
+        K = cam.calibration_matrix()
+        out.append(Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], cam.width, cam.height, pose.rotation.matrix(),
+                          pose.translation, im.name))
+    return out
+
+
+def _disagreement_deg(a, b) -> float | None:
+    """Median rotation difference (deg) of the images two reconstructions share, after a Sim(3) alignment."""
+    try:
+        *_, errors = align_to_reference(_cameras(a), _cameras(b))
+    except ValueError:  # fewer than three shared images, or degenerate centres
+        return None
+    return float(np.median([e["rotation_deg"] for e in errors.values()]))
 
 
 def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper: str = "auto", num_threads: int,
                    seed: int, tries: int, progress: bool):
-    """Reconstruct the reference images with ``mapper`` (``auto``: both, keep the better by :func:`_model_rank`).
+    """Reconstruct the reference images with ``mapper`` (``auto``: both, keep the better by :func:`_model_rank`,
+    warn when they disagree by more than :data:`DISAGREEMENT_WARN_DEG`).
 
     Returns
     -------
@@ -249,7 +279,8 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
     model_dir : Path
         ``rec`` written to disk (the inference registration continues from it).
     summary : dict
-        Per mapper tried: registered images and mean reprojection error (px), and which was chosen.
+        Per mapper tried: registered images and mean reprojection error (px); which was chosen; with both,
+        their ``disagreement_deg`` and a ``warning`` when it is large.
     """
     if mapper not in MAPPERS:
         raise ValueError(f"unknown mapper {mapper!r}; choose one of {', '.join(MAPPERS)}")
@@ -276,12 +307,20 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
             "(each scene point in 3+ photos), textured surfaces, sideways camera motion rather than rotation on "
             "the spot, and sharp images; add more reference photos"
         )
-    chosen = min(usable, key=lambda k: _model_rank(usable[k]))
+    chosen = min(usable, key=lambda k: _model_rank(k, usable[k]))
     summary["chosen"] = chosen
     if len(usable) > 1:
+        disagreement = _disagreement_deg(usable["incremental"], usable["global"])
+        summary["disagreement_deg"] = None if disagreement is None else round(disagreement, 3)
         _say(progress, "reference models: " + ", ".join(
             f"{k} {v['registered']}/{len(ref)} images, {v['reprojection_error_px']:.3f} px"
             for k, v in summary.items() if isinstance(v, dict)) + f" -> {chosen}")
+        if disagreement is not None and disagreement > DISAGREEMENT_WARN_DEG:
+            summary["warning"] = (
+                f"the incremental and the global reference models disagree by {disagreement:.2f} deg (median "
+                f"rotation after a Sim(3) alignment): at least one is wrong by about that much, which misaligns "
+                "renders and change masks; more overlapping reference photos, or --mapper to force one")
+            warnings.warn(summary["warning"], UserWarning, stacklevel=3)
     rec = usable[chosen]
     model_dir = work / "sparse_ref_best"
     model_dir.mkdir()

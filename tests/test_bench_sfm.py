@@ -11,7 +11,7 @@ import sys
 import pytest
 from PIL import Image
 
-from splatkit.bench.sfm import (
+from splatkit.bench.sfm_detect import (
     average_rows,
     check_masks_align,
     check_reusable,

@@ -17,8 +17,9 @@ from .report import ImageReport, _say
 MATCHERS = ("exhaustive", "sequential", "vocabtree")
 #: Reference mappers; ``auto`` runs both and keeps the better model (:func:`_model_rank`).
 MAPPERS = ("auto", "incremental", "global")
-#: ``auto`` warns when its two reference models differ by more than this median rotation (deg). Where
-#: both were right on the synthetic suite they agreed within 0.4 deg.
+#: ``auto`` warns when its two reference models differ by more than this median rotation (deg). On the
+#: synthetic suite, where both were within 0.6 deg of the truth they agreed within 0.45 deg on 7 of 8
+#: instances (Garden/Instance_2: 1.8); where one was off by 1-50 deg they disagreed by 1.7-40 deg.
 DISAGREEMENT_WARN_DEG = 1.0
 
 #: Minimum reference observations for a 3D point to be kept in the final model.
@@ -237,7 +238,7 @@ def _model_rank(mapper: str, rec) -> tuple[int, int]:
     """Sort key, best first: more registered reference images, then the global model.
 
     On the synthetic suite (``benchmarks/results/sfm_mappers.md``) the global mapper registered every
-    reference image of 19 of 20 instances, the incremental one of 13; where both registered all, the
+    reference image of 17 of 20 instances, the incremental one of 11; where both registered all, the
     global model had the lower true rotation error on 8 of 11 instances, while incremental mapping bent
     around 360-degree loops it failed to close (1.2 deg on Lounge/Instance_1, 50 deg on
     Lounge/Instance_2). Reprojection errors do not tell them apart: the global pipeline filters its

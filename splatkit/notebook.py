@@ -39,9 +39,9 @@ from splatkit.metrics import evaluate_masks, summarize
 SMOKE_ENV = "SPLATKIT_SMOKE"
 RUNS_ENV = "SPLATKIT_NOTEBOOK_RUNS"
 ITERATIONS_ENV = "SPLATKIT_ITERATIONS"
+SUITE_RUNS_ENV = "SPLATKIT_SUITE_RUNS"
 #: (reference, change, augmentation) iterations of smoke runs.
 SMOKE_ITERATIONS = (60, 30, 20)
-SUITE_RUNS_ENV = "SPLATKIT_SUITE_RUNS"
 #: Full-mode default on a CPU, the suite benchmark's: fewer than the paper's 7000 / 3000 / 3000
 #: (override with SPLATKIT_ITERATIONS).
 FULL_ITERATIONS = (1500, 750, 500)

@@ -247,7 +247,7 @@ def add_arguments(parser) -> None:
                              "(default: %(default)s)")
     parser.add_argument("--instances", nargs="*", default=None, help="Scene/Instance_k names (default: all)")
     parser.add_argument("--matcher", default="exhaustive", choices=["exhaustive", "sequential", "vocabtree"])
-    parser.add_argument("--mapper", default="auto", choices=["auto", "incremental", "global"],
+    parser.add_argument("--mapper", default="incremental", choices=["auto", "incremental", "global"],
                         help="reference reconstruction (see splatkit register --help; default: %(default)s)")
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL",
                         help="COLMAP camera model estimated before undistortion (default: %(default)s)")

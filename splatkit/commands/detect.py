@@ -149,7 +149,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--ref-images", help="raw reference photos (instead of INSTANCE): registered with pycolmap")
     p.add_argument("--inf-images", help="raw inference photos (with --ref-images)")
     p.add_argument("--matcher", default="exhaustive", choices=["exhaustive", "sequential", "vocabtree"])
-    p.add_argument("--mapper", default="auto", choices=["auto", "incremental", "global"],
+    p.add_argument("--mapper", default="incremental", choices=["auto", "incremental", "global"],
                    help="reference reconstruction with --ref-images (see splatkit register --help)")
     p.add_argument("--skip-unposed", action="store_true",
                    help="skip images without a pose in the model (reported) instead of failing")

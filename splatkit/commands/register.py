@@ -27,8 +27,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--mapper",
         choices=["auto", "incremental", "global"],
-        default="auto",
-        help="reference reconstruction: COLMAP's incremental or global (GLOMAP) mapper, or auto (default): both, "
+        default="incremental",
+        help="reference reconstruction: COLMAP's incremental (default) or global (GLOMAP) mapper, or auto: both, "
         "keeping the model with more registered reference images, the global one on a tie, and warning when the "
         "two disagree by more than 1 deg",
     )

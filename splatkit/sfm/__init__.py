@@ -8,7 +8,7 @@ exactly that with pycolmap (>= 4):
 1. stage the images under their instance names (inference names contain ``test``),
 2. SIFT extraction (CPU) and matching of *all* images in one database
    (exhaustive | sequential | vocabtree),
-3. mapping restricted to the reference images: incremental and global SfM (``mapper="auto"``), the
+3. mapping restricted to the reference images: incremental SfM, or also global SfM (``mapper="auto"``), the
    model with more registered images kept, the global one on a tie (incremental SfM can bend around a
    360-degree loop it fails to close), and a warning when the two disagree by more than a degree,
 4. a second incremental-mapping pass started from that model with ``fix_existing_frames`` and the
@@ -63,7 +63,7 @@ def register(
     out,
     *,
     matcher: str = "exhaustive",
-    mapper: str = "auto",
+    mapper: str = "incremental",
     camera_model: str = "SIMPLE_RADIAL",
     single_camera: bool = False,
     progress: bool = True,

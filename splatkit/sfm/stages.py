@@ -224,7 +224,10 @@ def _map_global(db: Path, images: Path, work: Path, ref: list[str], *, num_threa
     out.mkdir()
     opts = pycolmap.GlobalPipelineOptions()
     opts.image_names = ref
-    opts.num_threads = num_threads
+    # One thread: with several, the same inputs and seed gave different models from run to run (3.1 vs
+    # 58.7 deg on Playground/Instance_1); global mapping of a capture this size takes seconds anyway.
+    del num_threads
+    opts.num_threads = 1
     opts.random_seed = seed
     try:
         recs = pycolmap.global_mapping(db, images, out, opts)
@@ -269,7 +272,7 @@ def _disagreement_deg(a, b) -> float | None:
     return float(np.median([e["rotation_deg"] for e in errors.values()]))
 
 
-def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper: str = "auto", num_threads: int,
+def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper: str = "incremental", num_threads: int,
                    seed: int, tries: int, progress: bool):
     """Reconstruct the reference images with ``mapper`` (``auto``: both, keep the better by :func:`_model_rank`,
     warn when they disagree by more than :data:`DISAGREEMENT_WARN_DEG`).

@@ -600,11 +600,13 @@ def show_grid(rows, *, columns=None, row_labels=None, title: str | None = None, 
 
 
 def _box_edges(center, rotation, extent) -> np.ndarray:
-    """(12, 2, 3) end points of the edges of an oriented box."""
-    signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], np.float64)
-    corners = np.asarray(center) + (signs * np.asarray(extent) / 2) @ np.asarray(rotation).T
-    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if np.sum(signs[a] != signs[b]) == 1]
-    return np.stack([[corners[a], corners[b]] for a, b in edges])
+    """(12, 2, 3) end points of the edges of an oriented box (Open3D's box line set)."""
+    import open3d as o3d
+
+    box = o3d.geometry.OrientedBoundingBox(np.asarray(center, np.float64), np.asarray(rotation, np.float64),
+                                           np.asarray(extent, np.float64))
+    lines = o3d.geometry.LineSet.create_from_oriented_bounding_box(box)
+    return np.asarray(lines.points)[np.asarray(lines.lines)]
 
 
 def pointcloud_figure(pointcloud_ply, lineset_ply, true_boxes=None, *, views=((90, -90), (30, -60)),

@@ -143,7 +143,7 @@ def register_row(instance_dir, dest, **register_kwargs) -> dict:
             unregistered=res.unregistered("all"),
             n_points=res.n_points,
             reference_drift=res.reference_drift,
-            reference_mapping=json.loads((Path(dest) / "registration.json").read_text()).get("reference_mapping"),
+            reference_mapping=res.reference_mapping,
             **pose_errors(dest, instance_dir),
         )
     row["seconds"] = time.perf_counter() - t0

@@ -66,23 +66,38 @@ def read_model(sparse_dir) -> ColmapModel:
         rec = pycolmap.Reconstruction(str(sparse_dir))
     except Exception as err:  # pycolmap raises bare RuntimeErrors on malformed files
         raise ValueError(f"cannot read the COLMAP model in {sparse_dir}: {err}") from err
-    cameras = []
-    for image in rec.images.values():
-        if not image.has_pose:
-            continue
-        cam = rec.cameras[image.camera_id]
-        pose = image.cam_from_world()
-        x, y, z, w = pose.rotation.quat  # pycolmap stores x, y, z, w
-        cameras.append(
-            Camera.from_colmap(
-                cam.model.name, cam.width, cam.height, cam.params, [w, x, y, z], pose.translation, image.name
-            )
-        )
-    cameras.sort(key=lambda c: c.name)
+    cameras = reconstruction_cameras(rec)
     pts = list(rec.points3D.values())
     points = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
     colors = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
     return ColmapModel(cameras, points, colors)
+
+
+def reconstruction_cameras(rec, *, pinhole_part: bool = False) -> list[Camera]:
+    """The posed images of a ``pycolmap.Reconstruction`` as cameras, sorted by name.
+
+    Parameters
+    ----------
+    rec : pycolmap.Reconstruction
+    pinhole_part : bool
+        False: cameras must be undistorted (``Camera.from_colmap`` rejects distortion with the fix).
+        True: any camera model, keeping only its calibration matrix (for comparing poses, e.g. of
+        SfM models before undistortion).
+    """
+    cameras = []
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        cam, pose = rec.cameras[image.camera_id], image.cam_from_world()
+        if pinhole_part:
+            K = cam.calibration_matrix()
+            cameras.append(Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], cam.width, cam.height,
+                                  pose.rotation.matrix(), pose.translation, image.name))
+        else:
+            x, y, z, w = pose.rotation.quat  # pycolmap stores x, y, z, w
+            cameras.append(Camera.from_colmap(cam.model.name, cam.width, cam.height, cam.params, [w, x, y, z],
+                                              pose.translation, image.name))
+    return sorted(cameras, key=lambda c: c.name)
 
 
 def _intrinsics_key(cam: Camera) -> tuple:

@@ -221,7 +221,7 @@ def register(
         _replace_dir(inst, out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    result = RegistrationResult(out, reports, n_points, timings, drift)
+    result = RegistrationResult(out, reports, n_points, timings, drift, mapping)
     _summarise(result, progress)
     return result
 

@@ -55,6 +55,8 @@ class RegistrationResult:
     reference_drift : float
         Largest change of a reference camera centre during inference registration (0 when the
         reference frames are held fixed, as they should be).
+    reference_mapping : dict or None
+        The reference mappers tried and the one kept (``registration.json``'s ``reference_mapping``).
     """
 
     instance_dir: Path
@@ -62,6 +64,7 @@ class RegistrationResult:
     n_points: int
     timings: dict[str, float] = field(default_factory=dict)
     reference_drift: float = 0.0
+    reference_mapping: dict | None = None
 
     def unregistered(self, which: str = "inference") -> list[str]:
         """Names of unregistered images of ``which`` (``"reference"``, ``"inference"`` or ``"all"``)."""

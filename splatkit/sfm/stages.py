@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cameras import Camera
+from ..datasets.colmap import reconstruction_cameras
 from .align import align_to_reference
 from .report import ImageReport, _say
 
@@ -214,7 +214,7 @@ def _map_incremental(db: Path, images: Path, work: Path, ref: list[str], *, num_
     return best
 
 
-def _map_global(db: Path, images: Path, work: Path, ref: list[str], *, num_threads: int, seed: int, progress: bool):
+def _map_global(db: Path, images: Path, work: Path, ref: list[str], *, seed: int, progress: bool):
     """Global SfM (GLOMAP in COLMAP: rotation averaging, then global positioning and bundle adjustment) of
     the reference images only; None when it fails."""
     import pycolmap
@@ -224,9 +224,8 @@ def _map_global(db: Path, images: Path, work: Path, ref: list[str], *, num_threa
     out.mkdir()
     opts = pycolmap.GlobalPipelineOptions()
     opts.image_names = ref
-    # One thread: with several, the same inputs and seed gave different models from run to run (3.1 vs
-    # 58.7 deg on Playground/Instance_1); global mapping of a capture this size takes seconds anyway.
-    del num_threads
+    # One thread whatever the caller's count: with several, the same inputs and seed gave different
+    # models from run to run (3.1 vs 58.7 deg on Playground/Instance_1); it takes seconds anyway.
     opts.num_threads = 1
     opts.random_seed = seed
     try:
@@ -250,23 +249,11 @@ def _model_rank(mapper: str, rec) -> tuple[int, int]:
     return -rec.num_reg_images(), 0 if mapper == "global" else 1
 
 
-def _cameras(rec) -> list[Camera]:
-    """The registered images of a reconstruction as cameras (pose and the pinhole part of the intrinsics)."""
-    out = []
-    for im in rec.images.values():
-        if not im.has_pose:
-            continue
-        cam, pose = rec.cameras[im.camera_id], im.cam_from_world()
-        K = cam.calibration_matrix()
-        out.append(Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], cam.width, cam.height, pose.rotation.matrix(),
-                          pose.translation, im.name))
-    return out
-
-
 def _disagreement_deg(a, b) -> float | None:
     """Median rotation difference (deg) of the images two reconstructions share, after a Sim(3) alignment."""
     try:
-        *_, errors = align_to_reference(_cameras(a), _cameras(b))
+        *_, errors = align_to_reference(reconstruction_cameras(a, pinhole_part=True),
+                                        reconstruction_cameras(b, pinhole_part=True))
     except ValueError:  # fewer than three shared images, or degenerate centres
         return None
     return float(np.median([e["rotation_deg"] for e in errors.values()]))
@@ -293,7 +280,7 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
         models["incremental"] = _map_incremental(db, images, work, ref, num_threads=num_threads, seed=seed,
                                                  tries=tries, progress=progress)
     if mapper in ("auto", "global"):
-        models["global"] = _map_global(db, images, work, ref, num_threads=num_threads, seed=seed, progress=progress)
+        models["global"] = _map_global(db, images, work, ref, seed=seed, progress=progress)
     usable = {k: r for k, r in models.items() if r is not None and r.num_reg_images() >= 2}
     summary = {k: None if r is None else {"registered": r.num_reg_images(),
                                           "reprojection_error_px": round(float(r.compute_mean_reprojection_error()), 4)}

@@ -36,6 +36,7 @@ from splatkit.raster import change_stream, rasterize
 from splatkit.train import TrainConfig, TrainView, fit
 
 MASK_KINDS = ("f", "s", "fs")
+INIT_POINTS = ("auto", "sparse", "interpolated")
 #: Densification budget of ``max_gaussians="auto"``, per pixel of one reference image.
 AUTO_GAUSSIANS_PER_PIXEL = 1.0
 #: Steps that train the change channels in the paper: 3000 joint + 3000 augmented.
@@ -75,6 +76,11 @@ class DetectConfig:
         ``max(1, 6000 / (change_iterations + aug_iterations))``. Adam moves a parameter by about
         its learning rate per step, so this keeps the reach of c̃ at the paper's 6000 change steps
         when a run uses fewer; at the paper's iteration counts it is exactly the paper's value.
+    init_points : str
+        Initial points of 3DGS_ref: ``"sparse"`` (the model's points, as 3DGS), ``"interpolated"``
+        (those plus points on the surfaces between them, :mod:`splatkit.init_points`: SfM points
+        cover only the matchable textures) or ``"auto"`` (default): interpolated for an instance
+        that ``splatkit register`` wrote (it has a ``registration.json``), sparse otherwise.
     max_gaussians : int, "auto" or None
         Densification stops growing beyond this count. ``"auto"`` (default): one Gaussian per pixel
         of a reference image (32 400 at 240x135), see :data:`AUTO_GAUSSIANS_PER_PIXEL`; ``None``:
@@ -95,6 +101,7 @@ class DetectConfig:
     change_opacity_init: float = 0.1
     change_lr: float | None = None
     sh_degree: int = 3
+    init_points: str = "auto"
     max_gaussians: int | str | None = "auto"
     seed: int = 0
     backend: str = "auto"
@@ -102,6 +109,8 @@ class DetectConfig:
     def __post_init__(self) -> None:
         if self.masks not in MASK_KINDS and not self.masks.startswith("external:"):
             raise ValueError(f"masks must be one of {MASK_KINDS} or external:DIR, got {self.masks!r}")
+        if self.init_points not in INIT_POINTS:
+            raise ValueError(f"init_points must be one of {INIT_POINTS}, got {self.init_points!r}")
         if not 0 <= self.change_sh_degree <= 3:
             raise ValueError(f"change SH degree must be in 0..3, got {self.change_sh_degree}")
         if not (self.max_gaussians in ("auto", None) or (isinstance(self.max_gaussians, int)
@@ -109,12 +118,19 @@ class DetectConfig:
             raise ValueError(f"max_gaussians must be a positive int, 'auto' or None, got {self.max_gaussians!r}")
 
     def resolved(self, instance: Instance) -> DetectConfig:
-        """This configuration with ``max_gaussians="auto"`` replaced by the instance's budget."""
-        if self.max_gaussians != "auto":
-            return self
-        views = instance.reference or instance.inference
-        pixels = views[0].camera.width * views[0].camera.height if views else 0
-        return replace(self, max_gaussians=max(1, round(AUTO_GAUSSIANS_PER_PIXEL * pixels)))
+        """This configuration with the ``"auto"`` settings decided for ``instance``.
+
+        ``max_gaussians``: the instance's budget; ``init_points``: interpolated for a registered one.
+        """
+        out = self
+        if self.init_points == "auto":
+            registered = (Path(instance.root) / "registration.json").is_file()
+            out = replace(out, init_points="interpolated" if registered else "sparse")
+        if self.max_gaussians == "auto":
+            views = instance.reference or instance.inference
+            pixels = views[0].camera.width * views[0].camera.height if views else 0
+            out = replace(out, max_gaussians=max(1, round(AUTO_GAUSSIANS_PER_PIXEL * pixels)))
+        return out
 
     @property
     def effective_change_lr(self) -> float:
@@ -178,9 +194,18 @@ def fit_reference(instance: Instance, config: DetectConfig, *, progress=True) ->
         raise ValueError(f"{instance.root}: no reference images (file names without 'test')")
     if len(instance.points) == 0:
         raise ValueError(f"{instance.root}: the COLMAP model has no 3D points to initialise the Gaussians")
-    init = Gaussians.from_points(instance.points, instance.colors, sh_degree=config.sh_degree)
-    cfg = config.resolved(instance).train_config("reference")
-    return fit(init, train_views(instance.reference), cfg, extent=reference_extent(instance),
+    config = config.resolved(instance)
+    views = train_views(instance.reference)
+    points, colors = instance.points, instance.colors
+    if config.init_points == "interpolated":
+        from splatkit.init_points import interpolated_points
+
+        images = [v.image.permute(1, 2, 0).numpy() for v in views]
+        extra, extra_colors = interpolated_points(points, [v.camera for v in views], images, seed=config.seed)
+        points, colors = np.vstack([points, extra]), np.vstack([colors, extra_colors])
+    init = Gaussians.from_points(points, colors, sh_degree=config.sh_degree)
+    cfg = config.train_config("reference")
+    return fit(init, views, cfg, extent=reference_extent(instance),
                progress="1/4 reference 3DGS" if progress else False).gaussians
 
 
@@ -414,7 +439,10 @@ class Pipeline:
             g.save_ply(path)
             return g
 
-        ref_key = _key("reference", ref_fingerprint, cfg.ref_iterations, cfg.sh_degree, cfg.max_gaussians, cfg.seed)
+        # The default init stays out of the key so runs made before the option still hit their cache.
+        init = () if cfg.init_points == "sparse" else (cfg.init_points,)
+        ref_key = _key("reference", ref_fingerprint, cfg.ref_iterations, cfg.sh_degree, cfg.max_gaussians, cfg.seed,
+                       *init)
         g_ref = self._timed("reference", ref_key, [c / "reference.ply"],
                             lambda: save_model(fit_reference(inst, cfg, progress=self.progress), c / "reference.ply"),
                             lambda: Gaussians.load_ply(c / "reference.ply"), seconds)

@@ -171,3 +171,30 @@ def test_true_runs_with_other_settings_are_not_overwritten(tmp_path):
     check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]))
     with pytest.raises(ValueError, match="ref_iterations 1500 there, 30 now"):
         check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "30"]))
+
+
+def _bench_again(suite, out, *extra) -> tuple[int, dict]:
+    argv = ["bench", "sfm", "--suite", str(suite), "--out", str(out), "--threads", "2", "--reuse-registrations", *extra]
+    rc = main(argv)
+    return rc, json.loads((out / "sfm.json").read_text())[0]
+
+
+def test_reuse_keeps_a_registration_made_with_the_same_settings(bench, suite, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(bench[0] / NAME, out / NAME)
+    stamp = (out / NAME / "registration.json").stat().st_mtime_ns
+    rc, row = _bench_again(suite, out)
+    assert rc == 0 and row["reused"] is True
+    assert (out / NAME / "registration.json").stat().st_mtime_ns == stamp
+    first = json.loads((bench[0] / "sfm.json").read_text())[0]
+    assert row["reference"] == pytest.approx(first["reference"])  # same poses, same errors
+    rc, row = _bench_again(suite, out, "--mapper", "global")
+    assert rc == 1 and "registered with other settings (mapper 'incremental' there, 'global' now)" in row["error"]
+    assert (out / NAME / "registration.json").stat().st_mtime_ns == stamp
+
+
+def test_reuse_of_a_corrupt_report_names_the_file(suite, tmp_path):
+    (tmp_path / NAME).mkdir(parents=True)
+    (tmp_path / NAME / "registration.json").write_text("{not json")
+    rc, row = _bench_again(suite, tmp_path)
+    assert rc == 1 and "registration.json: not a registration report" in row["error"]

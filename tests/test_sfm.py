@@ -146,6 +146,10 @@ def test_disagreement_of_two_models_is_their_rotation_difference():
 
     assert _disagreement_deg(model(0.0), model(0.0)) == pytest.approx(0.0, abs=1e-6)
     assert _disagreement_deg(model(0.0), model(2.0)) == pytest.approx(2.0, abs=1e-6)
+    partial = model(30.0)
+    partial.images = {i: partial.images[i] for i in range(3)}
+    assert _disagreement_deg(model(0.0), partial) == pytest.approx(30.0, abs=1e-6)
+    assert _disagreement_deg(model(0.0), partial, min_shared=4) is None  # a fragment is not compared
 
 
 def test_unknown_mapper_fails_before_any_work(raw_capture, tmp_path):
@@ -153,6 +157,29 @@ def test_unknown_mapper_fails_before_any_work(raw_capture, tmp_path):
     with pytest.raises(ValueError, match="unknown mapper 'sparse'.*auto, incremental, global"):
         register(ref, inf, tmp_path / "out", mapper="sparse", progress=False)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.filterwarnings("ignore:.*no gt mask")
+def test_registered_instance_starts_from_interpolated_points_near_the_truth(raw_capture, registered):
+    from scipy.spatial import cKDTree
+
+    from splatkit.change import DetectConfig
+    from splatkit.init_points import interpolated_points
+
+    inst, _, _ = raw_capture
+    sfm, truth = load_instance(registered), load_instance(inst)
+    assert DetectConfig().resolved(sfm).init_points == "interpolated"
+    assert DetectConfig().resolved(truth).init_points == "sparse"
+    views = sfm.reference
+    new, _ = interpolated_points(sfm.points, [v.camera for v in views], [v.image() for v in views])
+    assert len(new) > len(sfm.points)
+    scale, R, t, _ = align_to_reference(sfm.cameras, truth.cameras)
+    extent = camera_extent(truth.cameras)
+    tree = cKDTree(truth.points)  # the generator's surface samples
+    gap_new = np.median(tree.query(scale * new @ R.T + t)[0]) / extent
+    gap_sfm = np.median(tree.query(scale * sfm.points @ R.T + t)[0]) / extent
+    # As close to the true surfaces as SfM's own triangulated points.
+    assert gap_new < 1.5 * gap_sfm, (gap_new, gap_sfm)
 
 
 def test_output_is_a_paslcd_instance(registered):

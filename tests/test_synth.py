@@ -153,3 +153,22 @@ def test_bad_arguments_raise_clear_errors(tmp_path):
         build_scene("Nowhere", np.random.default_rng(0))
     with pytest.raises(SystemExit):  # argparse rejects the size before anything runs
         cli_main(["synth", "--suite", "tiny", "--out", str(tmp_path), "--size", "2x2"])
+
+
+def test_a_larger_size_renders_the_same_capture(tiny_suite, tmp_path):
+    from splatkit.datasets.colmap import read_model
+
+    small = generate_suite("tiny", tmp_path, size=(64, 36), scenes=["Tiny"], progress=False)
+    for inst in ("Tiny/Instance_1",):
+        a = {c.name: c for c in read_model(tiny_suite / inst / "sparse" / "0").cameras}
+        b = {c.name: c for c in read_model(small / inst / "sparse" / "0").cameras}
+        assert a.keys() == b.keys()
+        for name, cam in a.items():
+            np.testing.assert_allclose(b[name].R, cam.R, atol=1e-12)
+            np.testing.assert_allclose(b[name].t, cam.t, atol=1e-12)
+            assert b[name].fx == pytest.approx(cam.fx * 64 / cam.width)
+        truth = json.loads((tiny_suite / inst / "scene.json").read_text())["changes"]
+        assert [c["type"] for c in json.loads((small / inst / "scene.json").read_text())["changes"]] == \
+            [c["type"] for c in truth]
+    with pytest.raises(ValueError, match="no scene.*Nowhere"):
+        generate_suite("tiny", tmp_path, scenes=["Nowhere"])

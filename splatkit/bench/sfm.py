@@ -109,7 +109,29 @@ def pose_errors(registered_dir, truth_dir) -> dict:
     return row
 
 
-def register_row(instance_dir, dest, **register_kwargs) -> dict:
+#: Registration settings that must match for ``--reuse-registrations`` to keep an instance.
+REUSED_SETTINGS = ("matcher", "mapper", "camera_model", "single_camera")
+
+
+def reuse_registration(dest, register_kwargs: dict):
+    """The :class:`RegistrationResult` of ``dest`` when registered with the same settings, else None.
+
+    Raises ``ValueError`` when ``dest`` was registered with other settings (it would be overwritten).
+    """
+    from splatkit.sfm.report import read_report
+
+    if not (Path(dest) / "registration.json").is_file():
+        return None
+    result, settings = read_report(dest)
+    diff = [f"{k} {settings.get(k)!r} there, {register_kwargs[k]!r} now" for k in REUSED_SETTINGS
+            if k in register_kwargs and settings.get(k) != register_kwargs[k]]
+    if diff:
+        raise ValueError(f"{dest} was registered with other settings ({'; '.join(diff)}): pass the same options "
+                         "or another --out")
+    return result
+
+
+def register_row(instance_dir, dest, *, reuse: bool = False, **register_kwargs) -> dict:
     """Register one instance and measure its pose errors: one row of the table.
 
     Parameters
@@ -118,6 +140,9 @@ def register_row(instance_dir, dest, **register_kwargs) -> dict:
         The true-pose instance.
     dest : Path
         The registered instance to write.
+    reuse : bool
+        Keep ``dest`` when it holds a registration made with the same settings
+        (:func:`reuse_registration`; ``seconds`` is then its recorded stage time).
     **register_kwargs
         Passed to :func:`register_instance`.
 
@@ -132,8 +157,10 @@ def register_row(instance_dir, dest, **register_kwargs) -> dict:
     t0 = time.perf_counter()
     row = {"instance": instance_name(instance_dir), "truth_dir": str(instance_dir), "instance_dir": str(dest),
            **image_counts(instance_dir)}
+    reused = None
     try:
-        res = register_instance(instance_dir, dest, **register_kwargs)
+        reused = reuse_registration(dest, register_kwargs) if reuse else None
+        res = reused or register_instance(instance_dir, dest, **register_kwargs)
     except ValueError as err:  # one failing instance must not hide the others' numbers
         row["error"] = str(err)
     else:
@@ -147,6 +174,8 @@ def register_row(instance_dir, dest, **register_kwargs) -> dict:
             **pose_errors(dest, instance_dir),
         )
     row["seconds"] = time.perf_counter() - t0
+    if reused is not None:
+        row.update(reused=True, seconds=sum(reused.timings.values()))
     return row
 
 
@@ -158,6 +187,7 @@ def bench_sfm(
     progress: bool = False,
     detect=None,
     true_runs=None,
+    reuse: bool = False,
     **register_kwargs,
 ) -> list[dict]:
     """Register every instance of a suite from raw folders, measure the pose errors, optionally detect.
@@ -179,6 +209,8 @@ def bench_sfm(
         pipeline on both instances of every registered one (:func:`detect_pair`).
     true_runs : Path, optional
         Root of the true-pose runs, ``true_runs/<Scene>/<Instance>`` (default ``out/true_runs``).
+    reuse : bool
+        Keep instances already registered under ``out`` with the same settings (:func:`register_row`).
     **register_kwargs
         Passed to :func:`register_instance`.
 
@@ -196,7 +228,7 @@ def bench_sfm(
     rows = []
     for inst in selected:
         name = instance_name(inst)
-        row = register_row(inst, out / name, progress=progress, **register_kwargs)
+        row = register_row(inst, out / name, reuse=reuse, progress=progress, **register_kwargs)
         if progress:
             print(format_row(row), flush=True)
         if detect is not None and "error" not in row:
@@ -252,7 +284,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL",
                         help="COLMAP camera model estimated before undistortion (default: %(default)s)")
     parser.add_argument("--single-camera", action="store_true", help="one camera per set instead of one per image")
+    parser.add_argument("--max-features", type=int, default=8192, help="SIFT features per image (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=-1)
+    parser.add_argument("--reuse-registrations", action="store_true",
+                        help="keep instances already registered under OUT with the same matcher / mapper / camera "
+                             "options instead of registering them again (the global mapper's model varies between "
+                             "runs: this compares detect settings on the same poses, and resumes a stopped run)")
     parser.add_argument("--detect", action="store_true",
                         help="also run the change pipeline on the SfM and the true-pose instance with the detect "
                              "options below and compare their mIoU / F1 (OUT/sfm_detect.md, OUT/sfm_detect.json)")
@@ -275,10 +312,12 @@ def run(args) -> int:
         mapper=args.mapper,
         camera_model=args.camera_model,
         single_camera=args.single_camera,
+        max_features=args.max_features,
         num_threads=args.threads,
         progress=True,
         detect=args if args.detect else None,
         true_runs=args.true_runs,
+        reuse=args.reuse_registrations,
     )
     print(f"wrote {Path(args.out) / 'sfm.json'} ({len(rows)} instances; columns: reference/inference)")
     if args.detect:

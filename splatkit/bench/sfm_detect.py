@@ -266,12 +266,22 @@ def markdown_rows(rows: list[dict], long: pd.DataFrame, methods: list[str]) -> p
     return pd.DataFrame(cells).fillna("")
 
 
-def caption(rows: list[dict], long: pd.DataFrame) -> str:
+#: How each side's 3DGS_ref is initialised, per ``--init-points`` (the caption says it).
+INIT_NOTES = {
+    "auto": " (`--init-points auto`: the SfM run starts 3DGS_ref from SfM's points plus interpolated surface points, "
+            "the true-pose run from the instance's own points)",
+    "sparse": " (`--init-points sparse`: each run starts 3DGS_ref from its instance's points)",
+    "interpolated": " (`--init-points interpolated`: both runs add interpolated surface points to their instance's)",
+}
+
+
+def caption(rows: list[dict], long: pd.DataFrame, init_points: str = "auto") -> str:
     """What the table shows, how the views are chosen and which instances the average covers."""
     n_ok = long["instance"].nunique() if not long.empty else 0
     return (
         "Each cell is `true-pose run / SfM run (relative difference of the SfM run, %)`. Both runs of an instance "
-        "are made with the same detect options and scored on the same inference views: those SfM registered "
+        f"are made with the same detect options{INIT_NOTES[init_points]} and scored on the same inference views: "
+        "those SfM registered "
         "(`views scored`), so images SfM could not register are left out of the true-pose score too. Pose errors "
         "are medians after a Sim(3) alignment of the camera centres, for the reference / inference images. "
         f"Average: means over the {n_ok} instance(s) with both runs and the relative difference of those means"
@@ -300,10 +310,11 @@ def failures(rows: list[dict]) -> list[str]:
     return out
 
 
-def detect_markdown(rows: list[dict], long: pd.DataFrame, command: str) -> str:
+def detect_markdown(rows: list[dict], long: pd.DataFrame, command: str, init_points: str = "auto") -> str:
     """``sfm_detect.md``: the command, the caption, the per-instance table and the failures."""
     methods = table_methods(list(dict.fromkeys(long["method"]))) if not long.empty else []
-    md = ["```", command, "```", "", "# Change detection on SfM poses vs true poses", "", caption(rows, long), "",
+    md = ["```", command, "```", "", "# Change detection on SfM poses vs true poses", "",
+          caption(rows, long, init_points), "",
           to_markdown(markdown_rows(rows, long, methods))]
     if not long.empty:
         md += [target_line(long), ""]
@@ -329,10 +340,11 @@ def write_detect_report(rows: list[dict], out, args, command: str) -> str:
     from splatkit.io import write_text_atomic
 
     long = comparison_table(rows)
-    md = detect_markdown(rows, long, command)
+    init_points = getattr(args, "init_points", "auto")
+    md = detect_markdown(rows, long, command, init_points)
     doc = {
         "command": command,
-        "caption": caption(rows, long),
+        "caption": caption(rows, long, init_points),
         "settings": {**vars(config_from_args(args)), "downscale": args.downscale},
         "comparison": long.to_dict(orient="records"),
         "average": average_rows(long).to_dict(orient="records") if not long.empty else [],

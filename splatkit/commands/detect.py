@@ -41,6 +41,11 @@ def add_detect_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-gaussians", type=gaussian_budget, default="auto",
                    help="stop densifying beyond this many Gaussians: a number, 'auto' (default: one per pixel of a "
                         "reference image, 32400 at 240x135) or 'none' (unlimited, as 3DGS)")
+    g.add_argument("--init-points", choices=("auto", "sparse", "interpolated"), default="auto",
+                   help="initial points of 3DGS_ref: the model's points (sparse, as 3DGS), those plus points "
+                        "interpolated between them on planar surfaces and confirmed by other views (interpolated: "
+                        "SfM points cover only the matchable textures), or auto (default): interpolated for an "
+                        "instance written by `splatkit register`, sparse otherwise")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--backend", default="auto", choices=["auto", "torch", "numba"], help="rasterizer backend")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -65,7 +70,7 @@ def config_from_args(args) -> DetectConfig:
         ref_iterations=args.ref_iters, change_iterations=args.change_iters, aug_iterations=args.aug_iters,
         masks=args.masks, features=args.features, weights=args.weights, augment=not args.no_aug,
         alpha_filter=not args.no_alpha, change_sh_degree=args.sh_degree_change, max_gaussians=args.max_gaussians,
-        change_lr=getattr(args, "change_lr", None),
+        change_lr=getattr(args, "change_lr", None), init_points=getattr(args, "init_points", "auto"),
         seed=args.seed, backend=args.backend,
     )
 

@@ -42,6 +42,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         default=None,
         help="image size WIDTHxHEIGHT (default: 240x135 for paslcd-like, 128x72 for tiny)",
     )
+    p.add_argument("--scenes", nargs="+", default=None, metavar="NAME",
+                   help="generate only these scenes (default: all; scenes do not depend on each other)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=handler)
     return p
@@ -51,6 +53,7 @@ def handler(args) -> int:
     from splatkit.synth import generate_suite
 
     t0 = time.perf_counter()
-    root = generate_suite(args.suite, args.out, seed=args.seed, size=args.size, progress=not args.no_progress)
+    root = generate_suite(args.suite, args.out, seed=args.seed, size=args.size, scenes=args.scenes,
+                          progress=not args.no_progress)
     print(f"wrote {args.suite} suite to {root} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -71,6 +71,27 @@ class RegistrationResult:
         return [r.name for r in self.reports if not r.registered and which in ("all", r.set)]
 
 
+def read_report(instance_dir) -> tuple[RegistrationResult, dict]:
+    """The result and the settings of a finished registration, from its ``registration.json``.
+
+    Raises
+    ------
+    ValueError
+        When the file is missing or is not a registration report.
+    """
+    path = Path(instance_dir) / "registration.json"
+    try:
+        doc = json.loads(path.read_text())
+        reports = [ImageReport(**r) for r in doc["images"]]
+        result = RegistrationResult(Path(instance_dir), reports, doc["n_points"], doc.get("timings_s", {}),
+                                    doc["reference_drift"], doc.get("reference_mapping"))
+    except FileNotFoundError:
+        raise ValueError(f"{path}: not found (is {instance_dir} an instance written by `splatkit register`?)") from None
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a registration report ({err}); register the instance again") from None
+    return result, doc.get("settings", {})
+
+
 def _say(progress: bool, msg: str) -> None:
     if progress:
         print(f"[register] {msg}", file=sys.stderr, flush=True)

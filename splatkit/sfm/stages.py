@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 import warnings
@@ -21,6 +22,8 @@ MAPPERS = ("auto", "incremental", "global")
 #: synthetic suite, where both were within 0.6 deg of the truth they agreed within 0.45 deg on 7 of 8
 #: instances (Garden/Instance_2: 1.8); where one was off by 1-50 deg they disagreed by 1.7-40 deg.
 DISAGREEMENT_WARN_DEG = 1.0
+#: The two models are compared only when they share at least this fraction of the reference images.
+MIN_COMPARED_FRACTION = 0.5
 
 #: Minimum reference observations for a 3D point to be kept in the final model.
 MIN_REF_OBSERVATIONS = 2
@@ -249,12 +252,18 @@ def _model_rank(mapper: str, rec) -> tuple[int, int]:
     return -rec.num_reg_images(), 0 if mapper == "global" else 1
 
 
-def _disagreement_deg(a, b) -> float | None:
-    """Median rotation difference (deg) of the images two reconstructions share, after a Sim(3) alignment."""
+def _disagreement_deg(a, b, min_shared: int = 3) -> float | None:
+    """Median rotation difference (deg) of the images two reconstructions share, after a Sim(3) alignment.
+
+    None when they share fewer than ``min_shared`` images: a partial model agrees or disagrees with a
+    whole one on its few images by chance (a 3-image fragment measured 179° against a right model).
+    """
+    cams_a, cams_b = (reconstruction_cameras(r, pinhole_part=True) for r in (a, b))
+    if len({c.name for c in cams_a} & {c.name for c in cams_b}) < max(min_shared, 3):
+        return None
     try:
-        *_, errors = align_to_reference(reconstruction_cameras(a, pinhole_part=True),
-                                        reconstruction_cameras(b, pinhole_part=True))
-    except ValueError:  # fewer than three shared images, or degenerate centres
+        *_, errors = align_to_reference(cams_a, cams_b)
+    except ValueError:  # degenerate centres
         return None
     return float(np.median([e["rotation_deg"] for e in errors.values()]))
 
@@ -301,8 +310,12 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
     chosen = min(usable, key=lambda k: _model_rank(k, usable[k]))
     summary["chosen"] = chosen
     if len(usable) > 1:
-        disagreement = _disagreement_deg(usable["incremental"], usable["global"])
+        min_shared = math.ceil(MIN_COMPARED_FRACTION * len(ref))
+        disagreement = _disagreement_deg(usable["incremental"], usable["global"], min_shared)
         summary["disagreement_deg"] = None if disagreement is None else round(disagreement, 3)
+        if disagreement is None:
+            summary["disagreement_note"] = (f"not compared: the models share fewer than {min_shared} of the "
+                                            f"{len(ref)} reference images")
         _say(progress, "reference models: " + ", ".join(
             f"{k} {v['registered']}/{len(ref)} images, {v['reprojection_error_px']:.3f} px"
             for k, v in summary.items() if isinstance(v, dict)) + f" -> {chosen}")

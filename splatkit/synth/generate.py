@@ -216,6 +216,7 @@ def generate_suite(
     *,
     seed: int = 0,
     size: tuple[int, int] | None = None,
+    scenes: list[str] | None = None,
     progress: bool = True,
 ) -> Path:
     """Generate a synthetic suite in PASLCD layout.
@@ -230,7 +231,10 @@ def generate_suite(
     seed : int
         Everything is a deterministic function of ``(suite, seed, size)``.
     size : (width, height), optional
-        Image size; the suite's default (240x135 or 128x72) when None.
+        Image size; the suite's default (240x135 or 128x72) when None. Scenes, cameras and changes do
+        not depend on it: a larger size renders the same captures with more pixels.
+    scenes : list of str, optional
+        Generate only these scenes of the suite (each scene is independent of the others).
     progress : bool
         Show a tqdm bar over rendered images.
 
@@ -244,11 +248,16 @@ def generate_suite(
     config = SUITES[suite]
     if size is not None and (len(size) != 2 or min(size) < 8):
         raise ValueError(f"image size must be (width, height) with both >= 8, got {size}")
+    unknown = sorted(set(scenes or ()) - set(config.scenes))
+    if unknown:
+        raise ValueError(f"suite {suite!r} has no scene(s) {', '.join(unknown)}; "
+                         f"its scenes: {', '.join(config.scenes)}")
+    chosen = [name for name in config.scenes if not scenes or name in scenes]
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    total = len(config.scenes) * (config.n_inference + config.instances * config.n_reference)
+    total = len(chosen) * (config.n_inference + config.instances * config.n_reference)
     with tqdm(total=total, desc=f"synth {suite}", unit="img", disable=not progress) as bar:
-        for name in config.scenes:
+        for name in chosen:
             bar.set_postfix_str(name)
             generate_scene(name, root, config, seed=seed, size=size, bar=bar)
     return root

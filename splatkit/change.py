@@ -439,7 +439,7 @@ class Pipeline:
             g.save_ply(path)
             return g
 
-        # The default init stays out of the key so runs made before the option still hit their cache.
+        # The sparse init stays out of the key so runs made before the option still hit their cache.
         init = () if cfg.init_points == "sparse" else (cfg.init_points,)
         ref_key = _key("reference", ref_fingerprint, cfg.ref_iterations, cfg.sh_degree, cfg.max_gaussians, cfg.seed,
                        *init)

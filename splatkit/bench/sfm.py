@@ -109,22 +109,20 @@ def pose_errors(registered_dir, truth_dir) -> dict:
     return row
 
 
-#: Registration settings that must match for ``--reuse-registrations`` to keep an instance.
-REUSED_SETTINGS = ("matcher", "mapper", "camera_model", "single_camera")
-
-
 def reuse_registration(dest, register_kwargs: dict):
     """The :class:`RegistrationResult` of ``dest`` when registered with the same settings, else None.
 
-    Raises ``ValueError`` when ``dest`` was registered with other settings (it would be overwritten).
+    The settings compared are those ``registration.json`` records (matcher, mapper, camera options)
+    that ``register_kwargs`` also sets. Raises ``ValueError`` when one differs (``dest`` would be
+    overwritten).
     """
     from splatkit.sfm.report import read_report
 
     if not (Path(dest) / "registration.json").is_file():
         return None
     result, settings = read_report(dest)
-    diff = [f"{k} {settings.get(k)!r} there, {register_kwargs[k]!r} now" for k in REUSED_SETTINGS
-            if k in register_kwargs and settings.get(k) != register_kwargs[k]]
+    diff = [f"{k} {v!r} there, {register_kwargs[k]!r} now" for k, v in settings.items()
+            if k in register_kwargs and v != register_kwargs[k]]
     if diff:
         raise ValueError(f"{dest} was registered with other settings ({'; '.join(diff)}): pass the same options "
                          "or another --out")

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from splatkit.change import DetectConfig
+from splatkit.change import INIT_POINTS, DetectConfig
 
 EPILOG = """examples:
   splatkit detect datasets/synth-paslcd/Cantina/Instance_1 --out runs/cantina1
@@ -41,7 +41,7 @@ def add_detect_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-gaussians", type=gaussian_budget, default="auto",
                    help="stop densifying beyond this many Gaussians: a number, 'auto' (default: one per pixel of a "
                         "reference image, 32400 at 240x135) or 'none' (unlimited, as 3DGS)")
-    g.add_argument("--init-points", choices=("auto", "sparse", "interpolated"), default="auto",
+    g.add_argument("--init-points", choices=INIT_POINTS, default="auto",
                    help="initial points of 3DGS_ref: the model's points (sparse, as 3DGS), those plus points "
                         "interpolated between them on planar surfaces and confirmed by other views (interpolated: "
                         "SfM points cover only the matchable textures), or auto (default): interpolated for an "

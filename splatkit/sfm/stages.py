@@ -315,7 +315,7 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
         summary["disagreement_deg"] = None if disagreement is None else round(disagreement, 3)
         if disagreement is None:
             summary["disagreement_note"] = (f"not compared: the models share fewer than {min_shared} of the "
-                                            f"{len(ref)} reference images")
+                                            f"{len(ref)} reference images, or their centres are degenerate")
         _say(progress, "reference models: " + ", ".join(
             f"{k} {v['registered']}/{len(ref)} images, {v['reprojection_error_px']:.3f} px"
             for k, v in summary.items() if isinstance(v, dict)) + f" -> {chosen}")

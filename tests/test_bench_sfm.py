@@ -166,11 +166,27 @@ def test_relative_difference_average_and_failures():
     assert math.isnan(relative_pct(0.0, 0.2)) and relative_pct(0.2, 0.1) == pytest.approx(-50.0)
 
 
-def test_true_runs_with_other_settings_are_not_overwritten(tmp_path):
+def test_true_runs_with_other_settings_are_not_overwritten(tiny_suite, tmp_path):
+    instance = tiny_suite / NAME
     (tmp_path / "metrics.json").write_text(json.dumps({"config": {"ref_iterations": 1500, "seed": 0}}))
-    check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]))
+    check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]), instance)
     with pytest.raises(ValueError, match="ref_iterations 1500 there, 30 now"):
-        check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "30"]))
+        check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "30"]), instance)
+
+
+def test_auto_settings_are_compared_as_the_run_decided_them(tiny_suite, tmp_path):
+    # A run records init_points and max_gaussians as decided for its instance ("sparse" for a
+    # true-pose instance), so the default "auto" must match them and an explicit other value must not.
+    instance = tiny_suite / NAME
+    run = tmp_path / "run"
+    assert main(["detect", str(instance), "--out", str(run), "--ref-iters", "2", "--change-iters", "2",
+                 "--aug-iters", "1", "--quiet"]) == 0
+    recorded = json.loads((run / "metrics.json").read_text())["config"]
+    assert recorded["init_points"] == "sparse" and recorded["max_gaussians"] != "auto"
+    same = ["bench", "sfm", "--ref-iters", "2", "--change-iters", "2", "--aug-iters", "1"]
+    check_reusable(run, build_parser().parse_args(same), instance)
+    with pytest.raises(ValueError, match="init_points 'sparse' there, 'interpolated' now"):
+        check_reusable(run, build_parser().parse_args([*same, "--init-points", "interpolated"]), instance)
 
 
 def _bench_again(suite, out, *extra) -> tuple[int, dict]:

@@ -222,7 +222,7 @@ def bench_sfm(
     selected = [d for d in find_instances(suite_root) if not instances or instance_name(d) in instances]
     if detect is not None:  # before any registration: a clash must not cost hours first
         for inst in selected:
-            check_reusable(true_runs / instance_name(inst), detect)
+            check_reusable(true_runs / instance_name(inst), detect, inst)
     rows = []
     for inst in selected:
         name = instance_name(inst)

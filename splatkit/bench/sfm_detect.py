@@ -109,11 +109,13 @@ def score_run(instance: Instance, run_dir, args, stems) -> dict[str, dict]:
     return {r.pop("method"): r for r in table.to_dict(orient="records")}
 
 
-def check_reusable(run_dir, args) -> None:
+def check_reusable(run_dir, args, instance_dir) -> None:
     """Raise ``ValueError`` when ``run_dir`` holds a run whose recorded settings differ from ``args``.
 
     Its stages would be recomputed and its outputs overwritten (a ``bench suite`` folder given as
-    ``--true-runs`` with other options). Settings recorded by older runs only are not compared.
+    ``--true-runs`` with other options). A run records its settings with the ``"auto"`` ones decided
+    for its instance, so ``args`` are decided for ``instance_dir`` the same way before they are
+    compared. Settings recorded by older runs only are not compared.
     """
     from splatkit.commands.detect import config_from_args
 
@@ -121,7 +123,8 @@ def check_reusable(run_dir, args) -> None:
     if not path.is_file():
         return
     done = json.loads(path.read_text()).get("config", {})
-    now = json.loads(json.dumps(vars(config_from_args(args)), default=str))
+    config = config_from_args(args).resolved(load_for_detect(instance_dir, args))
+    now = json.loads(json.dumps(vars(config), default=str))
     diff = [f"{k} {done[k]!r} there, {now[k]!r} now" for k in sorted(done.keys() & now.keys()) if done[k] != now[k]]
     if diff:
         raise ValueError(f"{run_dir} holds a run made with other settings ({'; '.join(diff)}): pass the same detect "

@@ -31,12 +31,13 @@ from splatkit.cameras import Camera, camera_extent
 from splatkit.datasets.paslcd import Instance, View
 from splatkit.gaussians import Gaussians
 from splatkit.io import write_json_atomic
-from splatkit.masks import CandidateMasks, candidate_masks, load_external_masks
+from splatkit.masks import THRESHOLD, CandidateMasks, candidate_masks, load_external_masks
 from splatkit.raster import change_stream, rasterize
 from splatkit.train import TrainConfig, TrainView, fit
 
 MASK_KINDS = ("f", "s", "fs")
 INIT_POINTS = ("auto", "sparse", "interpolated")
+CHANGE_TARGETS = ("binary", "continuous")
 #: Densification budget of ``max_gaussians="auto"``, per pixel of one reference image.
 AUTO_GAUSSIANS_PER_PIXEL = 1.0
 #: Steps that train the change channels in the paper: 3000 joint + 3000 augmented.
@@ -71,6 +72,15 @@ class DetectConfig:
         Adam steps already decides the mask and α̃ (lr 0.05) learns where change is visible.
     change_opacity_init : float
         Initial α̃ (0.1).
+    change_target : str
+        What the change stream is fitted to: ``"binary"`` (default), ``1(M >= 0.5)`` of the
+        supervising masks, or ``"continuous"``, the masks themselves (M_FS is 0 or in [0.5, 1]).
+        With continuous targets the L1 term pulls a changed pixel's rendered change down to its
+        mask value, often 0.55-0.7, so the multi-view consensus lands just above or below the 0.5
+        cut and thin or partly marked changes are lost. The authors' code behaves like the binary
+        target: it reads the saved masks back as 0..255 values, which the change stream never
+        reaches, so its L1 term only ever pushes a marked pixel up. Binary targets keep that
+        behaviour with the SSIM term still on the [0, 1] scale.
     change_lr : float, optional
         Learning rate of c̃. ``None``: the paper's (SH dc lr / 20 = 1.25e-4) scaled by
         ``max(1, 6000 / (change_iterations + aug_iterations))``. Adam moves a parameter by about
@@ -99,6 +109,7 @@ class DetectConfig:
     change_sh_degree: int = 0
     change_value_init: float = 0.5
     change_opacity_init: float = 0.1
+    change_target: str = "binary"
     change_lr: float | None = None
     sh_degree: int = 3
     init_points: str = "auto"
@@ -111,6 +122,8 @@ class DetectConfig:
             raise ValueError(f"masks must be one of {MASK_KINDS} or external:DIR, got {self.masks!r}")
         if self.init_points not in INIT_POINTS:
             raise ValueError(f"init_points must be one of {INIT_POINTS}, got {self.init_points!r}")
+        if self.change_target not in CHANGE_TARGETS:
+            raise ValueError(f"change_target must be one of {CHANGE_TARGETS}, got {self.change_target!r}")
         if not 0 <= self.change_sh_degree <= 3:
             raise ValueError(f"change SH degree must be in 0..3, got {self.change_sh_degree}")
         if not (self.max_gaussians in ("auto", None) or (isinstance(self.max_gaussians, int)
@@ -253,12 +266,20 @@ def inference_candidates(g_ref: Gaussians, instance: Instance, config: DetectCon
     return rendered, alpha, compare(rendered, _stack_images(instance.inference), config, extractor)
 
 
+def change_targets(masks: np.ndarray, config: DetectConfig) -> np.ndarray:
+    """(B, H, W) float32 targets of the change stream from (B, H, W) masks (``config.change_target``)."""
+    if config.change_target == "binary":
+        return (masks >= THRESHOLD).astype(np.float32)
+    return np.asarray(masks, dtype=np.float32)
+
+
 def supervision(masks: CandidateMasks, config: DetectConfig, views: list[View]) -> np.ndarray:
     """(B, H, W) change targets: the selected candidate masks, or external masks by stem."""
     if config.masks.startswith("external:"):
         h, w = masks.combined.shape[1:]
-        return load_external_masks(config.masks.split(":", 1)[1], [Path(v.name).stem for v in views], (h, w))
-    return masks.select(config.masks)
+        external = load_external_masks(config.masks.split(":", 1)[1], [Path(v.name).stem for v in views], (h, w))
+        return change_targets(external, config)
+    return change_targets(masks.select(config.masks), config)
 
 
 def fit_change(g_ref: Gaussians, instance: Instance, targets: np.ndarray, config: DetectConfig, *, progress=True):
@@ -283,7 +304,7 @@ def augment(
     """
     rendered, _, _ = render_views(g_change, [v.camera for v in instance.reference], backend=config.backend)
     ref_masks = compare(rendered, _stack_images(instance.reference), config, extractor)
-    ref_targets = ref_masks.select(config.masks if config.masks in MASK_KINDS else "fs")
+    ref_targets = change_targets(ref_masks.select(config.masks if config.masks in MASK_KINDS else "fs"), config)
     views = train_views(instance.inference, inf_targets, with_images=False)
     views += train_views(instance.reference, ref_targets, with_images=False)
     g_aug = fit(g_change, views, config.resolved(instance).train_config("augment"), extent=reference_extent(instance),
@@ -473,7 +494,9 @@ class Pipeline:
 
         g_final, ref_masks = g_change, None
         if cfg.augment and cfg.aug_iterations > 0:
-            aug_key = _key("augment", change_key, cfg.aug_iterations)
+            # Continuous targets stay out of the key so runs made before the option still hit their cache.
+            target = () if cfg.change_target == "continuous" else (cfg.change_target,)
+            aug_key = _key("augment", change_key, cfg.aug_iterations, *target)
 
             def augmented():
                 g, masks = augment(g_change, inst, targets, cfg, extractor=self.extractor, progress=self.progress)
@@ -497,6 +520,6 @@ def _targets_digest(targets: np.ndarray) -> str:
 
 __all__ = [
     "DetectConfig", "ChangeMaps", "Pipeline", "PipelineResult", "fit_reference", "inference_candidates",
-    "fit_change", "augment", "render_masks", "render_views", "compare", "supervision", "instance_fingerprint",
-    "views_fingerprint", "train_views",
+    "fit_change", "augment", "render_masks", "render_views", "compare", "supervision", "change_targets",
+    "instance_fingerprint", "views_fingerprint", "train_views",
 ]

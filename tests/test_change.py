@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from splatkit.change import DetectConfig, Pipeline, render_masks
+from splatkit.change import DetectConfig, Pipeline, change_targets, render_masks
 from splatkit.cli import main
 from splatkit.datasets.paslcd import load_instance
 from splatkit.report import write_outputs
@@ -76,6 +76,24 @@ def test_rerun_is_cached_and_option_change_reruns_only_downstream(first_run, ins
     subset = Pipeline(fewer_views, run, FAST, progress=False).run()
     assert subset.stage_seconds["reference"] == 0.0  # 3DGS_ref depends on the reference capture only
     assert subset.stage_seconds["candidates"] > 0.0
+
+
+def test_change_targets_binarise_at_the_cut_or_pass_through():
+    masks = np.array([[[0.0, 0.49, 0.5, 0.7, 1.0]]], np.float32)
+    np.testing.assert_array_equal(change_targets(masks, FAST), [[[0, 0, 1, 1, 1]]])
+    np.testing.assert_array_equal(change_targets(masks, replace(FAST, change_target="continuous")), masks)
+    with pytest.raises(ValueError, match="change_target"):
+        DetectConfig(change_target="soft")
+
+
+def test_binary_targets_render_a_stronger_change_than_continuous_ones(first_run, instance):
+    run, binary = first_run
+    continuous = Pipeline(instance, run, replace(FAST, change_target="continuous"), progress=False).run()
+    assert continuous.stage_seconds["reference"] == 0.0
+    assert continuous.stage_seconds["change"] > 0.0  # the targets differ, so does the change stage's key
+    marked = binary.inf_masks.combined >= 0.5
+    # Fitted to 1 instead of M_FS (mostly 0.5-0.8), the change stream renders more change where views agree.
+    assert binary.maps.change[marked].mean() > 1.05 * continuous.maps.change[marked].mean()
 
 
 def test_external_empty_masks_still_produce_outputs(instance, tmp_path):

@@ -38,3 +38,15 @@ def test_render_rejects_a_missing_model(tiny_suite, tmp_path, capsys):
     assert main(["render", str(tmp_path / "none.ply"), "--cameras", str(tiny_suite / "Tiny" / "Instance_1"),
                  "--out", str(tmp_path / "o")]) == 1
     assert "no such PLY" in capsys.readouterr().err
+
+
+def test_detect_options_reach_the_config():
+    from splatkit.commands.detect import config_from_args
+
+    args = build_parser().parse_args(["detect", "x", "--out", "o", "--change-target", "continuous",
+                                      "--init-points", "interpolated", "--no-aug"])
+    cfg = config_from_args(args)
+    assert (cfg.change_target, cfg.init_points, cfg.augment) == ("continuous", "interpolated", False)
+    assert config_from_args(build_parser().parse_args(["detect", "x", "--out", "o"])).change_target == "binary"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["detect", "x", "--out", "o", "--change-target", "soft"])

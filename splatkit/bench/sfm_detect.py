@@ -109,20 +109,25 @@ def score_run(instance: Instance, run_dir, args, stems) -> dict[str, dict]:
     return {r.pop("method"): r for r in table.to_dict(orient="records")}
 
 
+#: Detect settings added after runs were first recorded, with the behaviour those runs had.
+BEFORE_RECORDED = {"change_target": "continuous"}
+
+
 def check_reusable(run_dir, args, instance_dir) -> None:
     """Raise ``ValueError`` when ``run_dir`` holds a run whose recorded settings differ from ``args``.
 
     Its stages would be recomputed and its outputs overwritten (a ``bench suite`` folder given as
     ``--true-runs`` with other options). A run records its settings with the ``"auto"`` ones decided
     for its instance, so ``args`` are decided for ``instance_dir`` the same way before they are
-    compared. Settings recorded by older runs only are not compared.
+    compared. A setting older runs did not record is compared with the value they had
+    (:data:`BEFORE_RECORDED`); settings recorded by older runs only are not compared.
     """
     from splatkit.commands.detect import config_from_args
 
     path = Path(run_dir) / "metrics.json"
     if not path.is_file():
         return
-    done = json.loads(path.read_text()).get("config", {})
+    done = {**BEFORE_RECORDED, **json.loads(path.read_text()).get("config", {})}
     config = config_from_args(args).resolved(load_for_detect(instance_dir, args))
     now = json.loads(json.dumps(vars(config), default=str))
     diff = [f"{k} {done[k]!r} there, {now[k]!r} now" for k in sorted(done.keys() & now.keys()) if done[k] != now[k]]

@@ -494,9 +494,7 @@ class Pipeline:
 
         g_final, ref_masks = g_change, None
         if cfg.augment and cfg.aug_iterations > 0:
-            # Continuous targets stay out of the key so runs made before the option still hit their cache.
-            target = () if cfg.change_target == "continuous" else (cfg.change_target,)
-            aug_key = _key("augment", change_key, cfg.aug_iterations, *target)
+            aug_key = _key("augment", change_key, cfg.aug_iterations)  # change_key holds change_target
 
             def augmented():
                 g, masks = augment(g_change, inst, targets, cfg, extractor=self.extractor, progress=self.progress)

@@ -76,8 +76,8 @@ class DetectConfig:
         What the change stream is fitted to: ``"binary"`` (default), ``1(M >= 0.5)`` of the
         supervising masks, or ``"continuous"``, the masks themselves (M_FS is 0 or in [0.5, 1]).
         With continuous targets the L1 term pulls a changed pixel's rendered change down to its
-        mask value, often 0.55-0.7, so the multi-view consensus lands just above or below the 0.5
-        cut and thin or partly marked changes are lost. The authors' code behaves like the binary
+        mask value (median 0.63-0.73 on the synthetic suite), so the multi-view consensus lands at
+        the 0.5 cut and thin or partly marked changes are lost. The authors' code behaves like the binary
         target: it reads the saved masks back as 0..255 values, which the change stream never
         reaches, so its L1 term only ever pushes a marked pixel up. Binary targets keep that
         behaviour with the SSIM term still on the [0, 1] scale.

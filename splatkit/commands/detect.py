@@ -35,7 +35,7 @@ def add_detect_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--downscale", default="auto",
                    help="image downscale factor K, or 'auto' (smallest K with width/K <= 320; the paper trains "
                         "PASLCD at 1/8)")
-    g.add_argument("--change-target", choices=CHANGE_TARGETS, default="binary",
+    g.add_argument("--change-target", choices=CHANGE_TARGETS, default=DetectConfig.change_target,
                    help="fit the change stream to the masks binarised at 0.5 (default) or to their continuous "
                         "values (M_FS in [0.5, 1]; the change value then settles near the 0.5 cut)")
     g.add_argument("--change-lr", type=float, default=None,
@@ -73,7 +73,8 @@ def config_from_args(args) -> DetectConfig:
         ref_iterations=args.ref_iters, change_iterations=args.change_iters, aug_iterations=args.aug_iters,
         masks=args.masks, features=args.features, weights=args.weights, augment=not args.no_aug,
         alpha_filter=not args.no_alpha, change_sh_degree=args.sh_degree_change, max_gaussians=args.max_gaussians,
-        change_lr=getattr(args, "change_lr", None), change_target=getattr(args, "change_target", "binary"),
+        change_lr=getattr(args, "change_lr", None),
+        change_target=getattr(args, "change_target", DetectConfig.change_target),
         init_points=getattr(args, "init_points", "auto"), seed=args.seed, backend=args.backend,
     )
 

@@ -348,7 +348,7 @@ def score(preds: np.ndarray | dict, views) -> dict:
 def unseen_scores(run: Run, unseen) -> dict:
     """Scores of a run's change model rendered at held-out (never trained on) views."""
     maps = render_masks(run.result.g_final, [v.camera for v in unseen], alpha_filter=run.config.alpha_filter,
-                        backend=run.config.backend)
+                        reference=run.result.g_ref, backend=run.config.backend)
     return score(maps.binary, unseen)
 
 

@@ -8,6 +8,7 @@ Layout of ``RUN/``::
     renders/reference/<stem>.png   3DGS_ref at the inference poses
     grid/<stem>.png                inference | rendered ref | M_S | M_F | M_FS | ours | gt
     change_3dgs.ply                the change-aware model (standard 3DGS layout + change attributes)
+    reference_3dgs.ply             3DGS_ref (its alpha is the alpha filter's, see render_masks)
     metrics.json, metrics.csv, metrics.md   when ground truth exists
 """
 
@@ -105,6 +106,7 @@ def write_outputs(result: PipelineResult, instance: Instance, run_dir: str | os.
                result.maps.binary[i], gt_tile]
         save_image(run / "grid" / f"{stem}.png", qualitative_row(row))
     result.g_final.save_ply(run / "change_3dgs.ply")
+    result.g_ref.save_ply(run / "reference_3dgs.ply")  # its alpha filters masks at new poses (splatkit render)
 
     summary = {
         "instance": instance.name,

@@ -67,6 +67,11 @@ class TrainConfig:
     # Cantina, 120x68, budget 8160 Gaussians: 28.0 dB on the training views at step 2900, then 20.3 dB
     # at step 5000 with that pruning, 28.8 dB without; benchmarks/results/budget_pruning.md).
     max_gaussians: int | None = None
+    # Steps the model has already been trained with this schedule: the run takes steps
+    # start_step + 1 .. start_step + iterations, so the position learning rate, the densification
+    # window and the opacity resets continue where an earlier run stopped (the change stage
+    # continues 3DGS_ref's schedule, as the authors' code resumes its checkpoint).
+    start_step: int = 0
     seed: int = 0
     backend: str = "auto"
 
@@ -361,10 +366,15 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
     densify = config.densify and config.train_colors
     sh_degree = min(config.sh_degree_start, config.max_sh_degree) if config.train_colors else config.max_sh_degree
     result = FitResult(gaussians)
-    budget_bound = False  # has max_gaussians limited a densification round yet?
+    # Has max_gaussians limited densification yet? A model that starts at its budget (the change stage
+    # continuing a capped 3DGS_ref) is bound from the start: it could not regrow what the oversized
+    # pruning would remove in its first round.
+    budget_bound = config.max_gaussians is not None and len(gaussians) >= config.max_gaussians
     order: list[int] = []
     label = progress if isinstance(progress, str) else "fit"
-    bar = tqdm(range(1, config.iterations + 1), desc=label, disable=not progress, dynamic_ncols=True, leave=False)
+    last_step = config.start_step + config.iterations
+    bar = tqdm(range(config.start_step + 1, last_step + 1), desc=label, disable=not progress, dynamic_ncols=True,
+               leave=False)
     for step in bar:
         if "means" in opt.names:
             opt.set_lr("means", position_lr(step, config, extent))
@@ -404,10 +414,10 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
                                                   prune_oversized=not budget_bound)
                 stats = _DensifyStats(len(opt.gaussians))
             # 3DGS saves the final model before its reset would apply, so a reset on the last step is void.
-            if step % config.opacity_reset_every == 0 and step < config.iterations:
+            if step % config.opacity_reset_every == 0 and step < last_step:
                 reset_opacities(opt)
         loss_value = float(loss.detach())
-        if step % 10 == 0 or step == config.iterations:
+        if step % 10 == 0 or step == last_step:
             result.losses.append(loss_value)
             result.n_gaussians.append(len(opt.gaussians))
             bar.set_postfix(loss=f"{loss_value:.4f}", n=len(opt.gaussians))

@@ -169,7 +169,7 @@ def test_relative_difference_average_and_failures():
 def test_true_runs_with_other_settings_are_not_overwritten(tiny_suite, tmp_path):
     instance = tiny_suite / NAME
     (tmp_path / "metrics.json").write_text(json.dumps({"config": {"ref_iterations": 1500, "seed": 0,
-                                                                  "change_target": "binary"}}))
+                                                                  "change_target": "binary", "hull_seeds": True}}))
     check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]), instance)
     with pytest.raises(ValueError, match="ref_iterations 1500 there, 30 now"):
         check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "30"]), instance)
@@ -181,7 +181,10 @@ def test_runs_from_before_the_change_target_option_count_as_continuous(tiny_suit
     with pytest.raises(ValueError, match="change_target 'continuous' there, 'binary' now"):
         check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]), instance)
     check_reusable(tmp_path, build_parser().parse_args(
-        ["bench", "sfm", "--ref-iters", "1500", "--change-target", "continuous"]), instance)
+        ["bench", "sfm", "--ref-iters", "1500", "--change-target", "continuous", "--no-hull-seeds"]), instance)
+    with pytest.raises(ValueError, match="hull_seeds False there, True now"):
+        check_reusable(tmp_path, build_parser().parse_args(
+            ["bench", "sfm", "--ref-iters", "1500", "--change-target", "continuous"]), instance)
 
 
 def test_auto_settings_are_compared_as_the_run_decided_them(tiny_suite, tmp_path):

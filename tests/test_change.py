@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from splatkit.change import DetectConfig, Pipeline, change_targets, render_masks
+from splatkit.change import DetectConfig, Pipeline, change_targets, render_masks, render_views
 from splatkit.cli import main
 from splatkit.datasets.paslcd import load_instance
 from splatkit.report import write_outputs
@@ -42,7 +42,7 @@ def test_pipeline_outputs_and_metrics(first_run, instance):
                             "Change-3DGS +aug +alpha"}
     assert all(0.0 <= m["miou"] <= 1.0 for m in methods.values())
     assert summary["n_gaussians"] == len(result.g_final)
-    assert (run / "change_3dgs.ply").is_file()
+    assert (run / "change_3dgs.ply").is_file() and (run / "reference_3dgs.ply").is_file()
 
 
 def test_binary_mask_rule(first_run, instance):
@@ -53,6 +53,23 @@ def test_binary_mask_rule(first_run, instance):
     np.testing.assert_array_equal(maps.binary.astype(bool), expected)
     unfiltered = render_masks(result.g_final, cams, alpha_filter=False)
     np.testing.assert_array_equal(unfiltered.binary.astype(bool), maps.change >= 0.5)
+
+
+def test_alpha_filter_uses_the_reference_alpha_when_given(first_run, instance):
+    """The paper's A_ren is 3DGS_ref's alpha: where the reference has no Gaussians, no change survives."""
+    _, result = first_run
+    cams = [v.camera for v in instance.inference]
+    # A reference that covers only the left part of the scene (x below its median).
+    left = result.g_ref.subset(result.g_ref.means[:, 0] < result.g_ref.means[:, 0].median())
+    maps = render_masks(result.g_final, cams, reference=left)
+    _, left_alpha, _ = render_views(left, cams)
+    np.testing.assert_array_equal(maps.alpha, left_alpha)
+    np.testing.assert_array_equal(maps.binary.astype(bool), (maps.change >= 0.5) & (left_alpha >= 0.5))
+    own = render_masks(result.g_final, cams)
+    assert (left_alpha < 0.5).any() and maps.binary.sum() < own.binary.sum()
+    np.testing.assert_array_equal(maps.change, own.change)  # the reference only filters
+    _, ref_alpha, _ = render_views(result.g_ref, cams)
+    np.testing.assert_array_equal(result.maps.alpha, ref_alpha)  # what the pipeline filters with
 
 
 def test_change_model_keeps_colour_model_and_learns_change(first_run):
@@ -136,6 +153,16 @@ def test_change_lr_keeps_the_papers_reach():
     assert fixed.train_config("augment").change_lr == paper.effective_change_lr
 
 
+
+def test_change_schedule_places_the_change_stage_after_the_reference():
+    fixed = DetectConfig(ref_iterations=1500, change_iterations=750, max_gaussians=None)
+    assert replace(fixed, change_schedule="continue").train_config("change").start_step == 1500
+    assert replace(fixed, change_schedule="restart").train_config("change").start_step == 0
+    assert fixed.train_config("reference").start_step == 0
+    assert fixed.train_config("augment").start_step == 0  # no densification or reset there
+    with pytest.raises(ValueError, match="change_schedule"):
+        DetectConfig(change_schedule="resume")
+
 def test_auto_gaussian_budget_is_one_per_reference_pixel(instance):
     """``max_gaussians="auto"`` resolves to W x H of a reference image; explicit values pass through."""
     cam = instance.reference[0].camera
@@ -148,3 +175,22 @@ def test_auto_gaussian_budget_is_one_per_reference_pixel(instance):
         DetectConfig().train_config("reference")
     with pytest.raises(ValueError, match="max_gaussians"):
         DetectConfig(max_gaussians=0)
+
+
+def test_hull_seeds_go_to_the_added_object(first_run, instance):
+    """Fed the true masks, the seeds fill the added object's box and stay out of the removed and recoloured ones."""
+    from splatkit.change import _with_hull_seeds
+
+    _, result = first_run
+    truth = np.stack([v.gt_mask() for v in instance.inference]).astype(np.float32)
+    init = result.g_ref.with_change(0, value=0.5, opacity=0.1)
+    seeded = _with_hull_seeds(init, instance, truth, FAST)
+    seeds = seeded.means[len(init):].numpy()
+    np.testing.assert_array_equal(seeded.means[:len(init)].numpy(), init.means.numpy())
+    inside = {}
+    for change in json.loads((instance.root / "scene.json").read_text())["changes"]:
+        lo, hi = np.array(change["box_post"] or change["box_pre"]) + [[-0.05], [0.05]]
+        inside[change["type"]] = int(np.all((seeds >= lo) & (seeds <= hi), axis=1).sum())
+    assert inside["add"] >= 20
+    assert inside["remove"] == 0 and inside["recolor"] == 0
+    assert seeded.has_change and len(seeded.change) == len(seeded)

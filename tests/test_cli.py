@@ -41,12 +41,18 @@ def test_render_rejects_a_missing_model(tiny_suite, tmp_path, capsys):
 
 
 def test_detect_options_reach_the_config():
+    from splatkit.change import DetectConfig
     from splatkit.commands.detect import config_from_args
 
     args = build_parser().parse_args(["detect", "x", "--out", "o", "--change-target", "continuous",
                                       "--init-points", "interpolated", "--no-aug"])
     cfg = config_from_args(args)
     assert (cfg.change_target, cfg.init_points, cfg.augment) == ("continuous", "interpolated", False)
-    assert config_from_args(build_parser().parse_args(["detect", "x", "--out", "o"])).change_target == "binary"
+    default = config_from_args(build_parser().parse_args(["detect", "x", "--out", "o"]))
+    assert default == DetectConfig()
+    flipped = config_from_args(build_parser().parse_args(
+        ["detect", "x", "--out", "o", "--change-schedule", "restart" if default.change_schedule == "continue"
+         else "continue", "--no-hull-seeds" if default.hull_seeds else "--hull-seeds"]))
+    assert flipped.change_schedule != default.change_schedule and flipped.hull_seeds != default.hull_seeds
     with pytest.raises(SystemExit):
         build_parser().parse_args(["detect", "x", "--out", "o", "--change-target", "soft"])

@@ -1,5 +1,7 @@
 """The 3DGS optimiser: it learns a textured scene, densifies and prunes with Adam state intact."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -151,3 +153,43 @@ def test_fit_rejects_bad_input():
 
 def test_sh_rgb_helper():
     assert float(rgb_to_sh(0.5)) == 0.0
+
+
+def test_start_step_continues_the_schedule():
+    """A run with ``start_step`` takes the later steps: its lr, densification and resets follow them."""
+    gt = textured_wall(n_side=12)
+    views = wall_views(gt, n=4, size=(32, 24))
+    init = Gaussians.from_points(gt.means.numpy(), sh_degree=0)
+    seen: list[tuple[int, int]] = []
+    cfg = TrainConfig(iterations=60, densify_from=500, densify_every=50, densify_grad_threshold=0.0,
+                      opacity_reset_every=3000, max_sh_degree=0)
+
+    def record(step, g, loss):
+        seen.append((step, len(g)))
+
+    fresh = fit(init, views, cfg, progress=False, callback=record)
+    assert [s for s, _ in seen] == list(range(1, 61))
+    assert fresh.n_gaussians[-1] == len(init)  # steps 1..60 are before densify_from
+    seen.clear()
+    later = fit(init, views, replace(cfg, start_step=1000), progress=False, callback=record)
+    assert [s for s, _ in seen] == list(range(1001, 1061))
+    grown_at = next(s for s, n in seen if n != len(init))
+    assert grown_at == 1050  # the first densification step of the continued schedule
+    assert later.n_gaussians[-1] > len(init)
+
+
+
+def test_a_model_starting_at_its_budget_keeps_its_oversized_gaussians():
+    """Continuing a capped model: the first densification round must not prune what it cannot regrow."""
+    gt = textured_wall(n_side=12)
+    views = wall_views(gt, n=4, size=(32, 24))
+    big = Gaussians.from_points(np.zeros((1, 3)), sh_degree=1, opacity=0.5)
+    big.log_scales[:] = float(np.log(2.0))  # far above 0.1 x the scene extent
+    init = Gaussians(**{k: torch.cat([gt.tensors()[k], big.tensors()[k]]) for k in gt.tensors()})
+    cfg = TrainConfig(iterations=10, start_step=3000, densify_every=10, max_sh_degree=1)
+
+    def largest(result):
+        return float(result.gaussians.scales.max())
+
+    assert largest(fit(init, views, replace(cfg, max_gaussians=len(init)), progress=False)) > 1.0
+    assert largest(fit(init, views, cfg, progress=False)) < 1.0  # unbounded: pruned as in 3DGS

@@ -110,7 +110,7 @@ def score_run(instance: Instance, run_dir, args, stems) -> dict[str, dict]:
 
 
 #: Detect settings added after runs were first recorded, with the behaviour those runs had.
-BEFORE_RECORDED = {"change_target": "continuous"}
+BEFORE_RECORDED = {"change_target": "continuous", "change_schedule": "restart", "hull_seeds": False}
 
 
 def check_reusable(run_dir, args, instance_dir) -> None:

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from splatkit.change import CHANGE_TARGETS, INIT_POINTS, DetectConfig
+from splatkit.change import CHANGE_SCHEDULES, CHANGE_TARGETS, INIT_POINTS, DetectConfig
 
 EPILOG = """examples:
   splatkit detect datasets/synth-paslcd/Cantina/Instance_1 --out runs/cantina1
@@ -38,6 +38,13 @@ def add_detect_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--change-target", choices=CHANGE_TARGETS, default=DetectConfig.change_target,
                    help="fit the change stream to the masks binarised at 0.5 (default) or to their continuous "
                         "values (M_FS in [0.5, 1]; the change value then settles near the 0.5 cut)")
+    g.add_argument("--change-schedule", choices=CHANGE_SCHEDULES, default=DetectConfig.change_schedule,
+                   help="continue: the change stage takes the steps after the reference's of one 3DGS schedule "
+                        "(position lr decaying on, densification from the first step, as the authors' code); "
+                        "restart: a fresh schedule from step 1")
+    g.add_argument("--hull-seeds", action=argparse.BooleanOptionalAction, default=DetectConfig.hull_seeds,
+                   help="before the change stage, add Gaussians in the reference's free space that the candidate "
+                        "masks mark in most views (where an object was added; 3DGS_ref has none there)")
     g.add_argument("--change-lr", type=float, default=None,
                    help="learning rate of the change value c̃ (default: the paper's 1.25e-4, scaled up by "
                         "6000 / (change + aug iterations) when a run has fewer change steps than the paper)")
@@ -75,6 +82,8 @@ def config_from_args(args) -> DetectConfig:
         alpha_filter=not args.no_alpha, change_sh_degree=args.sh_degree_change, max_gaussians=args.max_gaussians,
         change_lr=getattr(args, "change_lr", None),
         change_target=getattr(args, "change_target", DetectConfig.change_target),
+        change_schedule=getattr(args, "change_schedule", DetectConfig.change_schedule),
+        hull_seeds=getattr(args, "hull_seeds", DetectConfig.hull_seeds),
         init_points=getattr(args, "init_points", "auto"), seed=args.seed, backend=args.backend,
     )
 

@@ -23,7 +23,8 @@ def handler(args) -> int:
     for cam, image in zip(cams, rgb):
         save_image(out / "rgb" / f"{Path(cam.name).stem}.png", image)
     if g.has_change:
-        maps = render_masks(g, cams, alpha_filter=not args.no_alpha, backend=args.backend)
+        reference = Gaussians.load_ply(args.reference) if args.reference else None
+        maps = render_masks(g, cams, alpha_filter=not args.no_alpha, reference=reference, backend=args.backend)
         for cam, change, binary in zip(cams, maps.change, maps.binary):
             stem = Path(cam.name).stem
             save_image(out / "change" / f"{stem}.png", change[..., None].repeat(3, -1))
@@ -41,6 +42,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--which", default="all", choices=["all", "reference", "inference"])
     p.add_argument("--downscale", type=float, default=1.0)
-    p.add_argument("--no-alpha", action="store_true")
+    p.add_argument("--reference", default=None,
+                   help="3DGS_ref PLY whose alpha filters the change masks, as the paper's (RUN/reference_3dgs.ply "
+                        "of a detect run); without it the change model's own alpha is used")
+    p.add_argument("--no-alpha", action="store_true", help="do not filter the change masks by alpha >= 0.5")
     p.add_argument("--backend", default="auto", choices=["auto", "torch", "numba"])
     p.set_defaults(func=handler)

@@ -2,11 +2,12 @@
 
 1. :func:`fit_reference` — 3DGS_ref on the reference views.
 2. :func:`inference_candidates` — render 3DGS_ref at the inference poses, candidate masks per view.
-3. :func:`fit_change` — Change-3DGS_inf: 3DGS_ref plus change channels (c̃, α̃), optimised on the
+3. :func:`fit_change` — Change-3DGS_inf: 3DGS_ref plus change channels (c̃, α̃) and seed Gaussians
+   where the candidate masks put added structure (:mod:`splatkit.change_seeds`), optimised on the
    inference images (RGB) and the candidate masks (change stream) jointly, densification on.
 4. :func:`augment` — render Change-3DGS_inf at the reference poses, candidate masks against the
    reference images, fine-tune only the change channels on both mask sets.
-5. :func:`render_masks` — change map, alpha and binary mask for any camera.
+5. :func:`render_masks` — change map, alpha (3DGS_ref's) and binary mask for any camera.
 
 :class:`Pipeline` composes them with caching: a stage is skipped on re-run when a JSON stamp next
 to its output records the same inputs (configuration, upstream stage, instance fingerprint), so
@@ -320,6 +321,10 @@ def _with_hull_seeds(init: Gaussians, instance: Instance, targets: np.ndarray, c
     renders = [rasterize(init, cam, backend=config.backend) for cam in cameras]
     depths = np.stack([r.depth.numpy() for r in renders])
     alphas = np.stack([r.alpha.numpy() for r in renders])
+    if not (alphas >= 0.5).any():
+        warnings.warn(f"{instance.name}: 3DGS_ref renders nothing opaque at the inference poses (are they registered "
+                      "in the reference's frame?); no hull seeds", stacklevel=3)
+        return init
     means = init.means.numpy()
     bounds = np.stack([np.percentile(means, 0.5, axis=0), np.percentile(means, 99.5, axis=0)])
     points, colors = added_structure_seeds(cameras, _stack_images(instance.inference), targets, depths, alphas,
@@ -569,8 +574,8 @@ class Pipeline:
                 lambda: (Gaussians.load_ply(c / "augmented.ply"), _load_masks(c / "reference_masks.npz")), seconds)
 
         start = time.perf_counter()
-        maps = render_masks(g_final, [v.camera for v in inst.inference], alpha_filter=cfg.alpha_filter, reference=g_ref,
-                            backend=cfg.backend)
+        maps = render_masks(g_final, [v.camera for v in inst.inference], alpha_filter=cfg.alpha_filter,
+                            reference=g_ref, backend=cfg.backend)
         seconds["render"] = time.perf_counter() - start
         return PipelineResult(g_ref, g_change, g_final, rendered, inf_masks, ref_masks, maps, seconds)
 

@@ -194,3 +194,14 @@ def test_hull_seeds_go_to_the_added_object(first_run, instance):
     assert inside["add"] >= 20
     assert inside["remove"] == 0 and inside["recolor"] == 0
     assert seeded.has_change and len(seeded.change) == len(seeded)
+
+
+def test_hull_seeds_skip_with_a_warning_when_the_reference_is_not_in_view(first_run, instance):
+    from splatkit.change import _with_hull_seeds
+
+    _, result = first_run
+    away = result.g_ref.with_change(0, value=0.5, opacity=0.1)
+    away = replace(away, means=away.means + 1000.0)  # nothing in front of any inference camera
+    truth = np.stack([v.gt_mask() for v in instance.inference]).astype(np.float32)
+    with pytest.warns(UserWarning, match="no hull seeds"):
+        assert _with_hull_seeds(away, instance, truth, FAST) is away

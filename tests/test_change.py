@@ -205,3 +205,17 @@ def test_hull_seeds_skip_with_a_warning_when_the_reference_is_not_in_view(first_
     truth = np.stack([v.gt_mask() for v in instance.inference]).astype(np.float32)
     with pytest.warns(UserWarning, match="no hull seeds"):
         assert _with_hull_seeds(away, instance, truth, FAST) is away
+
+
+def test_render_cli_filters_with_the_reference_it_is_given(first_run, instance, tmp_path):
+    from splatkit.masks import read_mask
+
+    _, result = first_run
+    model, reference = result.g_final.save_ply(tmp_path / "change.ply"), result.g_ref.save_ply(tmp_path / "ref.ply")
+    out = tmp_path / "out"
+    assert main(["render", str(model), "--cameras", str(instance.root), "--out", str(out), "--which", "inference",
+                 "--reference", str(reference)]) == 0
+    expected = render_masks(result.g_final, [v.camera for v in instance.inference], reference=result.g_ref).binary
+    for view, mask in zip(instance.inference, expected):
+        written = read_mask(out / "mask" / f"{view.name.rsplit('.', 1)[0]}.png")
+        np.testing.assert_array_equal(written >= 0.5, mask >= 0.5)

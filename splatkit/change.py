@@ -333,7 +333,7 @@ def _with_hull_seeds(init: Gaussians, instance: Instance, targets: np.ndarray, c
         return init
     seeds = Gaussians.from_points(points, colors, sh_degree=init.sh_degree).with_change(
         config.change_sh_degree, value=config.change_value_init, opacity=config.change_opacity_init)
-    return Gaussians(**{k: torch.cat([init.tensors()[k], seeds.tensors()[k]]) for k in init.tensors()})
+    return Gaussians.concat([init, seeds])
 
 
 def augment(

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -163,6 +164,14 @@ class Gaussians:
     def subset(self, index: torch.Tensor) -> Gaussians:
         """The Gaussians selected by a boolean mask or an index tensor."""
         return replace(self, **{k: v[index] for k, v in self.tensors().items()})
+
+    @classmethod
+    def concat(cls, parts: Sequence[Gaussians]) -> Gaussians:
+        """One set holding the Gaussians of ``parts`` in order (same fields and shapes in each)."""
+        names = parts[0].tensors()
+        if any(p.tensors().keys() != names.keys() for p in parts):
+            raise ValueError("Gaussians.concat: the parts differ in their fields (change channels in only some)")
+        return cls(**{k: torch.cat([p.tensors()[k] for p in parts]) for k in names})
 
     def check_finite(self) -> None:
         """Raise ``ValueError`` naming the first parameter that holds NaN or infinity."""

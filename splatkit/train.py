@@ -247,8 +247,7 @@ def densify_and_prune(
     small = max_scale <= config.percent_dense * extent
     clone, split = hot & small, hot & ~small
     if bool(clone.any() | split.any()):
-        appended = [g.subset(clone).detach(), _split_samples(g.subset(split).detach(), generator)]
-        appended = Gaussians(**{k: torch.cat([a.tensors()[k] for a in appended]) for k in g.tensors()})
+        appended = Gaussians.concat([g.subset(clone).detach(), _split_samples(g.subset(split).detach(), generator)])
         opt.rebuild(torch.nonzero(~split)[:, 0], appended)
         g = opt.gaussians
         grow = len(g) - (n - int(split.sum()))

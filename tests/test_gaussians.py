@@ -80,3 +80,13 @@ def test_shape_validation():
     g = random_gaussians(n=4)
     with pytest.raises(ValueError, match="sh_rest"):
         Gaussians(g.means, g.log_scales, g.quats, g.opacity_logits, g.sh_dc, torch.zeros(4, 5, 3))
+
+
+def test_concat_keeps_order_and_rejects_mixed_fields():
+    a = Gaussians.from_points(np.zeros((2, 3)), sh_degree=1)
+    b = Gaussians.from_points(np.ones((3, 3)), sh_degree=1)
+    both = Gaussians.concat([a, b])
+    assert len(both) == 5
+    np.testing.assert_array_equal(both.means.numpy(), np.r_[np.zeros((2, 3)), np.ones((3, 3))])
+    with pytest.raises(ValueError, match="differ in their fields"):
+        Gaussians.concat([a, b.with_change(0)])

@@ -185,7 +185,7 @@ def test_a_model_starting_at_its_budget_keeps_its_oversized_gaussians():
     views = wall_views(gt, n=4, size=(32, 24))
     big = Gaussians.from_points(np.zeros((1, 3)), sh_degree=1, opacity=0.5)
     big.log_scales[:] = float(np.log(2.0))  # far above 0.1 x the scene extent
-    init = Gaussians(**{k: torch.cat([gt.tensors()[k], big.tensors()[k]]) for k in gt.tensors()})
+    init = Gaussians.concat([gt, big])
     cfg = TrainConfig(iterations=10, start_step=3000, densify_every=10, max_sh_degree=1)
 
     def largest(result):

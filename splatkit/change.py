@@ -102,10 +102,13 @@ class DetectConfig:
         its learning rate per step, so this keeps the reach of c̃ at the paper's 6000 change steps
         when a run uses fewer; at the paper's iteration counts it is exactly the paper's value.
     init_points : str
-        Initial points of 3DGS_ref: ``"sparse"`` (the model's points, as 3DGS), ``"interpolated"``
-        (those plus points on the surfaces between them, :mod:`splatkit.init_points`: SfM points
-        cover only the matchable textures) or ``"auto"`` (default): interpolated for an instance
-        that ``splatkit register`` wrote (it has a ``registration.json``), sparse otherwise.
+        Initial points of 3DGS_ref: ``"interpolated"`` (default: the model's points plus points on
+        the surfaces between them, :mod:`splatkit.init_points`; SfM points cover only the matchable
+        textures, and a short schedule never grows Gaussians onto the bare surfaces between them),
+        ``"sparse"`` (the model's points only, as 3DGS and the paper) or ``"auto"``: interpolated
+        for an instance that ``splatkit register`` wrote (it has a ``registration.json``), sparse
+        otherwise. On the synthetic suite with true poses, interpolated is +2.0% mIoU over sparse
+        (15 of 20 instances better).
     max_gaussians : int, "auto" or None
         Densification stops growing beyond this count. ``"auto"`` (default): one Gaussian per pixel
         of a reference image (32 400 at 240x135), see :data:`AUTO_GAUSSIANS_PER_PIXEL`; ``None``:
@@ -129,7 +132,7 @@ class DetectConfig:
     hull_seeds: bool = True
     change_lr: float | None = None
     sh_degree: int = 3
-    init_points: str = "auto"
+    init_points: str = "interpolated"
     max_gaussians: int | str | None = "auto"
     seed: int = 0
     backend: str = "auto"

@@ -169,35 +169,41 @@ def test_relative_difference_average_and_failures():
 def test_true_runs_with_other_settings_are_not_overwritten(tiny_suite, tmp_path):
     instance = tiny_suite / NAME
     (tmp_path / "metrics.json").write_text(json.dumps({"config": {"ref_iterations": 1500, "seed": 0,
-                                                                  "change_target": "binary", "hull_seeds": True}}))
+                                                                  "change_target": "binary", "hull_seeds": True,
+                                                                  "init_points": "interpolated"}}))
     check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]), instance)
     with pytest.raises(ValueError, match="ref_iterations 1500 there, 30 now"):
         check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "30"]), instance)
 
 
-def test_runs_from_before_the_change_target_option_count_as_continuous(tiny_suite, tmp_path):
+def test_runs_from_before_an_option_count_with_the_behaviour_they_had(tiny_suite, tmp_path):
     instance = tiny_suite / NAME
     (tmp_path / "metrics.json").write_text(json.dumps({"config": {"ref_iterations": 1500}}))
     with pytest.raises(ValueError, match="change_target 'continuous' there, 'binary' now"):
         check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]), instance)
-    check_reusable(tmp_path, build_parser().parse_args(
-        ["bench", "sfm", "--ref-iters", "1500", "--change-target", "continuous", "--no-hull-seeds"]), instance)
+    old_settings = ["--change-target", "continuous", "--no-hull-seeds", "--init-points", "sparse"]
+    check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500", *old_settings]),
+                   instance)
+    with pytest.raises(ValueError, match="init_points 'sparse' there, 'interpolated' now"):
+        check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500", *old_settings[:3]]),
+                       instance)
     with pytest.raises(ValueError, match="hull_seeds False there, True now"):
         check_reusable(tmp_path, build_parser().parse_args(
             ["bench", "sfm", "--ref-iters", "1500", "--change-target", "continuous"]), instance)
 
 
 def test_auto_settings_are_compared_as_the_run_decided_them(tiny_suite, tmp_path):
-    # A run records init_points and max_gaussians as decided for its instance ("sparse" for a
-    # true-pose instance), so the default "auto" must match them and an explicit other value must not.
+    # A run records init_points and max_gaussians as decided for its instance ("auto" is "sparse" for
+    # a true-pose instance), so "auto" must match them and an explicit other value must not.
     instance = tiny_suite / NAME
     run = tmp_path / "run"
     assert main(["detect", str(instance), "--out", str(run), "--ref-iters", "2", "--change-iters", "2",
-                 "--aug-iters", "1", "--quiet"]) == 0
+                 "--aug-iters", "1", "--init-points", "auto", "--quiet"]) == 0
     recorded = json.loads((run / "metrics.json").read_text())["config"]
     assert recorded["init_points"] == "sparse" and recorded["max_gaussians"] != "auto"
     same = ["bench", "sfm", "--ref-iters", "2", "--change-iters", "2", "--aug-iters", "1"]
-    check_reusable(run, build_parser().parse_args(same), instance)
+    check_reusable(run, build_parser().parse_args([*same, "--init-points", "auto"]), instance)
+    check_reusable(run, build_parser().parse_args([*same, "--init-points", "sparse"]), instance)
     with pytest.raises(ValueError, match="init_points 'sparse' there, 'interpolated' now"):
         check_reusable(run, build_parser().parse_args([*same, "--init-points", "interpolated"]), instance)
 

@@ -168,8 +168,9 @@ def test_registered_instance_starts_from_interpolated_points_near_the_truth(raw_
 
     inst, _, _ = raw_capture
     sfm, truth = load_instance(registered), load_instance(inst)
-    assert DetectConfig().resolved(sfm).init_points == "interpolated"
-    assert DetectConfig().resolved(truth).init_points == "sparse"
+    assert DetectConfig(init_points="auto").resolved(sfm).init_points == "interpolated"
+    assert DetectConfig(init_points="auto").resolved(truth).init_points == "sparse"
+    assert DetectConfig().resolved(truth).init_points == "interpolated"
     views = sfm.reference
     new, _ = interpolated_points(sfm.points, [v.camera for v in views], [v.image() for v in views])
     assert len(new) > len(sfm.points)

@@ -110,7 +110,8 @@ def score_run(instance: Instance, run_dir, args, stems) -> dict[str, dict]:
 
 
 #: Detect settings added after runs were first recorded, with the behaviour those runs had.
-BEFORE_RECORDED = {"change_target": "continuous", "change_schedule": "restart", "hull_seeds": False}
+BEFORE_RECORDED = {"change_target": "continuous", "change_schedule": "restart", "hull_seeds": False,
+                   "init_points": "sparse"}
 
 
 def check_reusable(run_dir, args, instance_dir) -> None:
@@ -283,7 +284,7 @@ INIT_NOTES = {
 }
 
 
-def caption(rows: list[dict], long: pd.DataFrame, init_points: str = "auto") -> str:
+def caption(rows: list[dict], long: pd.DataFrame, init_points: str = "interpolated") -> str:
     """What the table shows, how the views are chosen and which instances the average covers."""
     n_ok = long["instance"].nunique() if not long.empty else 0
     return (
@@ -318,7 +319,7 @@ def failures(rows: list[dict]) -> list[str]:
     return out
 
 
-def detect_markdown(rows: list[dict], long: pd.DataFrame, command: str, init_points: str = "auto") -> str:
+def detect_markdown(rows: list[dict], long: pd.DataFrame, command: str, init_points: str = "interpolated") -> str:
     """``sfm_detect.md``: the command, the caption, the per-instance table and the failures."""
     methods = table_methods(list(dict.fromkeys(long["method"]))) if not long.empty else []
     md = ["```", command, "```", "", "# Change detection on SfM poses vs true poses", "",
@@ -348,7 +349,7 @@ def write_detect_report(rows: list[dict], out, args, command: str) -> str:
     from splatkit.io import write_text_atomic
 
     long = comparison_table(rows)
-    init_points = getattr(args, "init_points", "auto")
+    init_points = getattr(args, "init_points", "interpolated")
     md = detect_markdown(rows, long, command, init_points)
     doc = {
         "command": command,

@@ -51,11 +51,11 @@ def add_detect_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-gaussians", type=gaussian_budget, default="auto",
                    help="stop densifying beyond this many Gaussians: a number, 'auto' (default: one per pixel of a "
                         "reference image, 32400 at 240x135) or 'none' (unlimited, as 3DGS)")
-    g.add_argument("--init-points", choices=INIT_POINTS, default="auto",
-                   help="initial points of 3DGS_ref: the model's points (sparse, as 3DGS), those plus points "
-                        "interpolated between them on planar surfaces and confirmed by other views (interpolated: "
-                        "SfM points cover only the matchable textures), or auto (default): interpolated for an "
-                        "instance written by `splatkit register`, sparse otherwise")
+    g.add_argument("--init-points", choices=INIT_POINTS, default=DetectConfig.init_points,
+                   help="initial points of 3DGS_ref: the model's points plus points interpolated between them on "
+                        "planar surfaces and confirmed by other views (interpolated, default: SfM points cover "
+                        "only the matchable textures), the model's points only (sparse, as 3DGS and the paper), "
+                        "or auto: interpolated for an instance written by `splatkit register`, sparse otherwise")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--backend", default="auto", choices=["auto", "torch", "numba"], help="rasterizer backend")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -84,7 +84,7 @@ def config_from_args(args) -> DetectConfig:
         change_target=getattr(args, "change_target", DetectConfig.change_target),
         change_schedule=getattr(args, "change_schedule", DetectConfig.change_schedule),
         hull_seeds=getattr(args, "hull_seeds", DetectConfig.hull_seeds),
-        init_points=getattr(args, "init_points", "auto"), seed=args.seed, backend=args.backend,
+        init_points=getattr(args, "init_points", DetectConfig.init_points), seed=args.seed, backend=args.backend,
     )
 
 

@@ -16,7 +16,11 @@ Environment variables
 ``SPLATKIT_SUITE_RUNS=DIR``
     A ``splatkit bench suite`` output made with the full-mode settings (default ``<repo>/runs/suite_ds2``,
     the README's suite command). Full-mode runs start from its stage caches (hard links), so the notebooks
-    do not retrain what the benchmark trained; ``none`` turns this off.
+    do not retrain what the benchmark trained; ``none`` turns this off, and a folder that does not exist
+    is ignored with a warning.
+
+Relative folders in these variables are taken relative to the repository root: a notebook kernel runs in
+``notebooks/``, not where ``make notebooks`` was typed.
 
 Full mode on the synthetic suite uses the suite benchmark's settings (:data:`FULL_ITERATIONS`,
 :data:`FULL_DOWNSCALE`, :data:`FULL_MAX_GAUSSIANS`): the paper's iteration counts would take about 16 min
@@ -26,6 +30,7 @@ per instance and variant on a 2-core CPU (``benchmarks/results/detect_paper_sett
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -166,7 +171,7 @@ def settings(name: str, *, dataset: str = "paslcd", env: dict | None = None,
     env = env if env is not None else dict(os.environ)
     smoke = is_smoke(env)
     repo = repo_root(start)
-    runs = Path(env.get(RUNS_ENV) or repo / "runs" / "notebooks").resolve()
+    runs = _in_repo(env.get(RUNS_ENV) or "runs/notebooks", repo)
     ref, chg, aug = iterations(smoke, env)
     config = DetectConfig(ref_iterations=ref, change_iterations=chg, aug_iterations=aug,
                           max_gaussians="auto" if smoke else FULL_MAX_GAUSSIANS)
@@ -187,11 +192,28 @@ def settings(name: str, *, dataset: str = "paslcd", env: dict | None = None,
         label, real, downscale = "synthetic PASLCD-like suite", False, FULL_DOWNSCALE
     if dataset != "paslcd" and not real:
         label = f"{label}, converted to the {REAL_DATASETS[dataset]} layout (no real {REAL_DATASETS[dataset]} found)"
-    suite = env.get(SUITE_RUNS_ENV) or repo / "runs" / "suite_ds2"
-    use_suite = not (smoke or real or str(suite).lower() == "none") and Path(suite).is_dir()
-    suite_runs = Path(suite).resolve() if use_suite else None  # runs of the synthetic suite benchmark only
+    suite_runs = None if smoke or real else _suite_runs(env.get(SUITE_RUNS_ENV), repo)
     return Settings(name, smoke, label, root, real, runs / ("smoke" if smoke else "full"), figures, config,
                     downscale, suite_runs)
+
+
+def _in_repo(folder: str | os.PathLike, repo: Path) -> Path:
+    """``folder`` resolved, a relative one against the repository root."""
+    path = Path(folder).expanduser()
+    return (path if path.is_absolute() else repo / path).resolve()
+
+
+def _suite_runs(value: str | None, repo: Path) -> Path | None:
+    """The suite benchmark's run folder to seed full-mode runs from (``SPLATKIT_SUITE_RUNS``), if any."""
+    if value is not None and value.lower() == "none":
+        return None
+    path = _in_repo(value or "runs/suite_ds2", repo)
+    if path.is_dir():
+        return path
+    if value:  # the default folder may simply not have been made yet; a named one is a mistake
+        warnings.warn(f"{SUITE_RUNS_ENV}={value}: no folder {path}; the notebooks train every stage themselves",
+                      stacklevel=3)
+    return None
 
 
 def print_banner(s: Settings, reproduces: str) -> None:

@@ -35,10 +35,22 @@ def test_full_mode_uses_the_suite_benchmark_settings_and_its_runs(fake_repo, tmp
     other.mkdir()
     assert nb.settings("x", env={"SPLATKIT_SUITE_RUNS": str(other)}, start=fake_repo).suite_runs == other.resolve()
     assert nb.settings("x", env={"SPLATKIT_SUITE_RUNS": "none"}, start=fake_repo).suite_runs is None
-    assert nb.settings("x", env={"SPLATKIT_SUITE_RUNS": str(tmp_path / "missing")}, start=fake_repo).suite_runs is None
+    with pytest.warns(UserWarning, match="no folder"):
+        missing = nb.settings("x", env={"SPLATKIT_SUITE_RUNS": str(tmp_path / "missing")}, start=fake_repo)
+    assert missing.suite_runs is None
     smoke = nb.settings("x", env={"SPLATKIT_SMOKE": "1", "SPLATKIT_NOTEBOOK_RUNS": str(tmp_path / "r")},
                         start=fake_repo)
     assert smoke.suite_runs is None and smoke.config.max_gaussians == "auto" and smoke.downscale == 1.0
+
+
+def test_relative_folders_are_taken_from_the_repository_root(fake_repo, tmp_path, monkeypatch):
+    # A notebook kernel runs in notebooks/, so a path typed relative to the checkout must not depend on the cwd.
+    (fake_repo / "runs" / "suite_other").mkdir(parents=True, exist_ok=True)
+    monkeypatch.chdir(tmp_path)
+    s = nb.settings("x", env={"SPLATKIT_SUITE_RUNS": "runs/suite_other", "SPLATKIT_NOTEBOOK_RUNS": "runs/nb"},
+                    start=fake_repo)
+    assert s.suite_runs == (fake_repo / "runs" / "suite_other").resolve()
+    assert s.runs == (fake_repo / "runs" / "nb" / "full").resolve()
 
 
 def test_seeded_cache_shares_files_but_a_rewritten_stage_leaves_the_source_alone(tmp_path):

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from _results import suite_runs, write_result
 
 from splatkit.change import render_views
 from splatkit.datasets.paslcd import load_instance
@@ -47,14 +48,13 @@ def main(argv: list[str]) -> int:
         return 2
     runs, suite, out = map(Path, argv)
     rows = []
-    for aug in sorted(runs.glob("*/*/cache/augmented.ply")):
-        run = aug.parents[1]
+    for run in suite_runs(runs, "cache/augmented.ply"):
         rows.append({"scene": run.parent.name, "instance": run.name, **scores(run, suite / run.parent.name / run.name)})
     df = pd.DataFrame(rows)
     mean = {"scene": "Average", "instance": "all", **df.drop(columns=["scene", "instance"]).mean().to_dict()}
     df = pd.concat([df, pd.DataFrame([mean])], ignore_index=True).round(4)
-    command = "python benchmarks/scripts/alpha_source.py " + " ".join(argv)
-    out.write_text(f"```\n{command}\n```\n\nmIoU of Change-3DGS +aug at the inference poses.\n\n{to_markdown(df)}\n")
+    write_result(out, Path(__file__).name, argv,
+                 f"mIoU of Change-3DGS +aug at the inference poses.\n\n{to_markdown(df)}")
     print(to_markdown(df))
     return 0
 

@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 import torch
 import torch.nn.functional as F
+from _results import suite_runs, write_result
 
 from splatkit.change import render_views
 from splatkit.datasets.paslcd import load_instance
@@ -70,8 +71,7 @@ def main(argv: list[str]) -> int:
     weights = _resolve_efficientnet_weights(None)
     extractors = {b: EfficientNetLite0Extractor(weights, block=b) for b in BLOCKS}
     rows = []
-    for cache in sorted(runs.glob("*/*/cache/rendered_inference.npy")):
-        run = cache.parents[1]
+    for run in suite_runs(runs, "cache/rendered_inference.npy"):
         row = {"scene": run.parent.name, "instance": run.name,
                **scores(run, suite / run.parent.name / run.name, extractors)}
         print(row, flush=True)
@@ -79,11 +79,9 @@ def main(argv: list[str]) -> int:
     df = pd.DataFrame(rows)
     mean = df.drop(columns=["scene", "instance"]).mean()
     summary = pd.DataFrame({"variant": mean.index, "mean mIoU": mean.to_numpy()}).round(4)
-    command = "python benchmarks/scripts/candidate_variants.py " + " ".join(argv)
-    text = (f"```\n{command}\n```\n\nPer-view mIoU over the {len(df)} instances (no training: 3DGS_ref's cached "
-            f"renders at the inference poses).\n\n{to_markdown(summary)}\n\n## Per instance\n\n"
-            f"{to_markdown(df.round(3))}\n")
-    out.write_text(text)
+    write_result(out, Path(__file__).name, argv,
+                 f"Per-view mIoU over the {len(df)} instances (no training: 3DGS_ref's cached renders at the "
+                 f"inference poses).\n\n{to_markdown(summary)}\n\n## Per instance\n\n{to_markdown(df.round(3))}")
     print(to_markdown(summary))
     return 0
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from _results import suite_runs, write_result
 from PIL import Image
 
 from splatkit.metrics import to_markdown
@@ -52,17 +53,16 @@ def row(name: str, c: dict[str, int]) -> dict:
 def main(argv: list[str]) -> int:
     runs, suite, out = (Path(a) for a in argv)
     rows, total = [], {}
-    for run in sorted(runs.glob("*/Instance_*")):
+    for run in suite_runs(runs, "metrics.json"):
         c = counts(run, suite / run.parent.name / run.name)
         rows.append(row(f"{run.parent.name}/{run.name}", c))
         total = {k: total.get(k, 0) + v for k, v in c.items()}
     rows.append(row("**all (pixels summed)**", total))
     table = pd.DataFrame(rows)
-    text = (f"```\npython benchmarks/scripts/lifting_breakdown.py {' '.join(argv)}\n```\n\n"
-            "Candidate = per-view M_FS >= 0.5, final = Change-3DGS +aug +alpha binary mask. Recall columns are "
-            "fractions of the ground-truth changed pixels; FP columns fractions of the candidates' false-positive "
-            "pixels.\n\n" + to_markdown(table.round(3)) + "\n")
-    out.write_text(text)
+    text = write_result(out, Path(__file__).name, argv,
+                        "Candidate = per-view M_FS >= 0.5, final = Change-3DGS +aug +alpha binary mask. Recall "
+                        "columns are fractions of the ground-truth changed pixels; FP columns fractions of the "
+                        "candidates' false-positive pixels.\n\n" + to_markdown(table.round(3)))
     print(text)
     return 0
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from _results import suite_runs, write_result
 
 from splatkit.datasets.paslcd import load_instance
 from splatkit.masks import read_mask
@@ -63,8 +64,7 @@ def table(roots: list[Path], suite: Path) -> pd.DataFrame:
     totals: dict[str, dict[str, np.ndarray]] = {}
     for root in roots:
         acc: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(3, np.int64))
-        for metrics in sorted(root.glob("*/*/metrics.json")):
-            run = metrics.parent
+        for run in suite_runs(root, "metrics.json"):
             for kind, c in counts(run, suite / run.parent.name / run.name).items():
                 acc[kind] += c
         totals[str(root)] = acc
@@ -85,8 +85,7 @@ def main(argv: list[str]) -> int:
         return 2
     roots, suite, out = [Path(argv[0]), *map(Path, argv[3:])], Path(argv[1]), Path(argv[2])
     df = table(roots, suite)
-    command = "python benchmarks/scripts/recall_by_change_type.py " + " ".join(argv)
-    out.write_text(f"```\n{command}\n```\n\n{to_markdown(df)}\n")
+    write_result(out, Path(__file__).name, argv, to_markdown(df))
     print(to_markdown(df))
     return 0
 

@@ -349,7 +349,7 @@ def write_detect_report(rows: list[dict], out, args, command: str) -> str:
     from splatkit.io import write_text_atomic
 
     long = comparison_table(rows)
-    init_points = getattr(args, "init_points", "interpolated")
+    init_points = config_from_args(args).init_points
     md = detect_markdown(rows, long, command, init_points)
     doc = {
         "command": command,

@@ -14,7 +14,7 @@ Environment variables
 ``SPLATKIT_ITERATIONS=REF,CHANGE,AUG``
     Iterations of the full-mode runs (default :data:`FULL_ITERATIONS`; the paper's are 7000,3000,3000).
 ``SPLATKIT_SUITE_RUNS=DIR``
-    A ``splatkit bench suite`` output made with the full-mode settings (default ``<repo>/runs/suite_ds2``,
+    A ``splatkit bench suite`` output made with the full-mode settings (default ``<repo>/runs/suite_ds2_interp_seeds``,
     the README's suite command). Full-mode runs start from its stage caches (hard links), so the notebooks
     do not retrain what the benchmark trained; ``none`` turns this off, and a folder that does not exist
     is ignored with a warning.
@@ -45,6 +45,8 @@ SMOKE_ENV = "SPLATKIT_SMOKE"
 RUNS_ENV = "SPLATKIT_NOTEBOOK_RUNS"
 ITERATIONS_ENV = "SPLATKIT_ITERATIONS"
 SUITE_RUNS_ENV = "SPLATKIT_SUITE_RUNS"
+#: The README's suite benchmark output (its command's ``--out``), relative to the repository root.
+DEFAULT_SUITE_RUNS = "runs/suite_ds2_interp_seeds"
 #: (reference, change, augmentation) iterations of smoke runs.
 SMOKE_ITERATIONS = (60, 30, 20)
 #: Full-mode default on a CPU, the suite benchmark's: fewer than the paper's 7000 / 3000 / 3000
@@ -207,7 +209,7 @@ def _suite_runs(value: str | None, repo: Path) -> Path | None:
     """The suite benchmark's run folder to seed full-mode runs from (``SPLATKIT_SUITE_RUNS``), if any."""
     if value is not None and value.lower() == "none":
         return None
-    path = _in_repo(value or "runs/suite_ds2", repo)
+    path = _in_repo(value or DEFAULT_SUITE_RUNS, repo)
     if path.is_dir():
         return path
     if value:  # the default folder may simply not have been made yet; a named one is a mistake

@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import json
+from collections.abc import Callable, Sequence
 from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from splatkit.datasets.paslcd import Instance, load_instance
+from splatkit.metrics import evaluate_masks, summarize, to_markdown
 
 
 def suite_runs(runs: Path, marker: str) -> list[Path]:
@@ -17,3 +24,43 @@ def write_result(out: Path, script: str, argv: Sequence[str], body: str) -> str:
     text = f"```\npython benchmarks/scripts/{script} {' '.join(argv)}\n```\n\n{body}\n"
     Path(out).write_text(text)
     return text
+
+
+def instance_at_width(instance_dir: Path, width: int) -> Instance:
+    """The instance loaded at the image width (pixels) a run trained at."""
+    full_width = json.loads((Path(instance_dir) / "scene.json").read_text())["size"][0]
+    return load_instance(instance_dir, downscale=full_width / width)
+
+
+def inference_miou(masks: np.ndarray, instance: Instance) -> float:
+    """Mean IoU of (B, H, W) masks (>= 0.5 is change) against the inference views' ground truth."""
+    names = [v.name for v in instance.inference]
+    gts = {v.name: v.gt_mask() for v in instance.inference}
+    return summarize(evaluate_masks(dict(zip(names, np.asarray(masks, np.float32))), gts))["miou"]
+
+
+def variant_table_main(
+    argv: Sequence[str], doc: str, script: str, marker: str, scores: Callable[[Path, Path], dict[str, float]]
+) -> int:
+    """``main`` of a script that scores variants per instance: ``RUNS SUITE OUT.md`` in ``argv``.
+
+    ``scores(run, instance_dir)`` gives one instance's ``{variant: mIoU}``; the means over the
+    instances and the per-instance table go to ``OUT.md`` behind the exact command.
+    """
+    if len(argv) != 3:
+        print(doc)
+        return 2
+    runs, suite, out = map(Path, argv)
+    rows = []
+    for run in suite_runs(runs, marker):
+        row = {"scene": run.parent.name, "instance": run.name, **scores(run, suite / run.parent.name / run.name)}
+        print(row, flush=True)
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    mean = df.drop(columns=["scene", "instance"]).mean()
+    summary = pd.DataFrame({"variant": mean.index, "mean mIoU": mean.to_numpy()}).round(4)
+    write_result(out, script, argv,
+                 f"Per-view mIoU over the {len(df)} instances (no training: 3DGS_ref's cached renders at the "
+                 f"inference poses).\n\n{to_markdown(summary)}\n\n## Per instance\n\n{to_markdown(df.round(3))}")
+    print(to_markdown(summary))
+    return 0

@@ -9,37 +9,28 @@ alone, with the change model's alpha >= 0.5, and with 3DGS_ref's (``cache/refere
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _results import suite_runs, write_result
+from _results import inference_miou, instance_at_width, suite_runs, write_result
 
 from splatkit.change import render_views
-from splatkit.datasets.paslcd import load_instance
 from splatkit.gaussians import Gaussians
-from splatkit.metrics import evaluate_masks, summarize, to_markdown
+from splatkit.metrics import to_markdown
 
 
 def scores(run: Path, instance_dir: Path) -> dict[str, float]:
-    width = json.loads((instance_dir / "scene.json").read_text())["size"][0]
     final = Gaussians.load_ply(run / "cache" / "augmented.ply")
     reference = Gaussians.load_ply(run / "cache" / "reference.ply")
     probe = np.load(run / "cache" / "inference_masks.npz")["combined"]
-    instance = load_instance(instance_dir, downscale=width / probe.shape[2])
+    instance = instance_at_width(instance_dir, probe.shape[2])
     cams = [v.camera for v in instance.inference]
     _, own_alpha, change = render_views(final, cams, change=True)
     _, ref_alpha, _ = render_views(reference, cams)
-    gts = {v.name: v.gt_mask() for v in instance.inference}
-    names = [v.name for v in instance.inference]
-    out = {}
     filters = {"no filter": 1, "change-model alpha": own_alpha >= 0.5, "reference alpha": ref_alpha >= 0.5}
-    for label, keep in filters.items():
-        pred = ((change >= 0.5) & keep).astype(np.float32)
-        out[label] = summarize(evaluate_masks(dict(zip(names, pred)), gts))["miou"]
-    return out
+    return {label: inference_miou((change >= 0.5) & keep, instance) for label, keep in filters.items()}
 
 
 def main(argv: list[str]) -> int:

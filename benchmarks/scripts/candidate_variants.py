@@ -14,76 +14,51 @@ photos again, and the per-view Feature Diff and F&S masks are scored (mIoU) for:
 
 from __future__ import annotations
 
-import json
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import torch
 import torch.nn.functional as F
-from _results import suite_runs, write_result
+from _results import inference_miou, instance_at_width, variant_table_main
 
 from splatkit.change import render_views
 from splatkit.datasets.paslcd import load_instance
 from splatkit.features import EfficientNetLite0Extractor, _resolve_efficientnet_weights
 from splatkit.gaussians import Gaussians
 from splatkit.masks import THRESHOLD, candidate_masks, structure_mask
-from splatkit.metrics import evaluate_masks, summarize, to_markdown
 
 BLOCKS = (5, 6, 7, 8, 9, 10, 12, 14)
 #: The block splatkit uses (``EfficientNetLite0Extractor.block``).
 SPLATKIT_BLOCK = EfficientNetLite0Extractor.block
 
 
-def _miou(masks: np.ndarray, names: list[str], gts: dict[str, np.ndarray]) -> float:
-    return summarize(evaluate_masks(dict(zip(names, masks.astype(np.float32))), gts))["miou"]
-
-
 def scores(run: Path, instance_dir: Path, extractors: dict[int, EfficientNetLite0Extractor]) -> dict[str, float]:
     rendered = np.load(run / "cache" / "rendered_inference.npy").astype(np.float32)
     n, h, w, _ = rendered.shape
-    full_width = json.loads((instance_dir / "scene.json").read_text())["size"][0]
-    instance = load_instance(instance_dir, downscale=full_width / w)
+    instance = instance_at_width(instance_dir, w)
     real = np.stack([v.image() for v in instance.inference]).astype(np.float32)
-    names = [v.name for v in instance.inference]
-    gts = {v.name: v.gt_mask() for v in instance.inference}
     out = {}
     by_block = {block: candidate_masks(rendered, real, extractor) for block, extractor in extractors.items()}
     for block, masks in by_block.items():
-        out[f"FD block {block}"] = _miou(masks.feature_diff, names, gts)
-        out[f"F&S block {block}"] = _miou(masks.combined >= THRESHOLD, names, gts)
+        out[f"FD block {block}"] = inference_miou(masks.feature_diff, instance)
+        out[f"F&S block {block}"] = inference_miou(masks.combined >= THRESHOLD, instance)
     full = load_instance(instance_dir)
     rendered_full, _, _ = render_views(Gaussians.load_ply(run / "cache" / "reference.ply"),
                                        [v.camera for v in full.inference])
     structure_full = np.stack([structure_mask(rendered_full[i], full.inference[i].image(), seed=i) for i in range(n)])
     pooled = F.interpolate(torch.from_numpy(structure_full)[:, None], size=(h, w), mode="area")[:, 0].numpy()
     feature = by_block[SPLATKIT_BLOCK].feature
-    out["F&S, M_S at full resolution"] = _miou((feature >= THRESHOLD) & (pooled >= THRESHOLD), names, gts)
+    out["F&S, M_S at full resolution"] = inference_miou((feature >= THRESHOLD) & (pooled >= THRESHOLD), instance)
     return out
 
 
 def main(argv: list[str]) -> int:
-    if len(argv) != 3:
-        print(__doc__)
-        return 2
-    runs, suite, out = map(Path, argv)
     weights = _resolve_efficientnet_weights(None)
     extractors = {b: EfficientNetLite0Extractor(weights, block=b) for b in BLOCKS}
-    rows = []
-    for run in suite_runs(runs, "cache/rendered_inference.npy"):
-        row = {"scene": run.parent.name, "instance": run.name,
-               **scores(run, suite / run.parent.name / run.name, extractors)}
-        print(row, flush=True)
-        rows.append(row)
-    df = pd.DataFrame(rows)
-    mean = df.drop(columns=["scene", "instance"]).mean()
-    summary = pd.DataFrame({"variant": mean.index, "mean mIoU": mean.to_numpy()}).round(4)
-    write_result(out, Path(__file__).name, argv,
-                 f"Per-view mIoU over the {len(df)} instances (no training: 3DGS_ref's cached renders at the "
-                 f"inference poses).\n\n{to_markdown(summary)}\n\n## Per instance\n\n{to_markdown(df.round(3))}")
-    print(to_markdown(summary))
-    return 0
+    return variant_table_main(argv, __doc__, Path(__file__).name, "cache/rendered_inference.npy",
+                              partial(scores, extractors=extractors))
 
 
 if __name__ == "__main__":

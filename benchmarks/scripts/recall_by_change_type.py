@@ -21,9 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _results import suite_runs, write_result
+from _results import instance_at_width, suite_runs, write_result
 
-from splatkit.datasets.paslcd import load_instance
 from splatkit.masks import read_mask
 from splatkit.metrics import to_markdown
 
@@ -45,7 +44,7 @@ def counts(run: Path, instance_dir: Path) -> dict[str, np.ndarray]:
     """Per change type: [attributed gt pixels, marked by the candidates, marked by the final mask]."""
     scene = json.loads((instance_dir / "scene.json").read_text())
     candidates = np.load(run / "cache" / "inference_masks.npz")["combined"] >= 0.5
-    instance = load_instance(instance_dir, downscale=scene["size"][0] / candidates.shape[2])
+    instance = instance_at_width(instance_dir, candidates.shape[2])
     changes = scene["changes"]
     out: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(3, np.int64))
     for view, candidate in zip(instance.inference, candidates):

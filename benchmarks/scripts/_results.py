@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from splatkit.datasets.paslcd import Instance, load_instance
+from splatkit.masks import THRESHOLD, CandidateMasks
 from splatkit.metrics import evaluate_masks, summarize, to_markdown
 
 
@@ -32,11 +33,33 @@ def instance_at_width(instance_dir: Path, width: int) -> Instance:
     return load_instance(instance_dir, downscale=full_width / width)
 
 
+def cached_inference(run: Path, instance_dir: Path) -> tuple[np.ndarray, np.ndarray, Instance]:
+    """3DGS_ref's cached renders at the inference poses, the inference photos, and the instance.
+
+    Returns
+    -------
+    rendered, real : np.ndarray
+        (B, H, W, 3) float32 in [0, 1], at the run's resolution.
+    instance : Instance
+        Loaded at that resolution.
+    """
+    rendered = np.load(Path(run) / "cache" / "rendered_inference.npy").astype(np.float32)
+    instance = instance_at_width(instance_dir, rendered.shape[2])
+    real = np.stack([v.image() for v in instance.inference]).astype(np.float32)
+    return rendered, real, instance
+
+
 def inference_miou(masks: np.ndarray, instance: Instance) -> float:
     """Mean IoU of (B, H, W) masks (>= 0.5 is change) against the inference views' ground truth."""
     names = [v.name for v in instance.inference]
     gts = {v.name: v.gt_mask() for v in instance.inference}
     return summarize(evaluate_masks(dict(zip(names, np.asarray(masks, np.float32))), gts))["miou"]
+
+
+def baseline_and_fs_miou(masks: CandidateMasks, instance: Instance, label: str) -> dict[str, float]:
+    """``{"FD <label>": ..., "F&S <label>": ...}``: per-view Feature Diff and F&S (M_FS >= 0.5) mIoU."""
+    return {f"FD {label}": inference_miou(masks.feature_diff, instance),
+            f"F&S {label}": inference_miou(masks.combined >= THRESHOLD, instance)}
 
 
 def variant_table_main(

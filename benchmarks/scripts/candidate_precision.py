@@ -18,17 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _results import instance_at_width, suite_runs, write_result
+from _results import cached_inference, suite_runs, write_result
 
 from splatkit.masks import THRESHOLD
 from splatkit.metrics import to_markdown
 
 
 def stats(run: Path, instance_dir: Path) -> dict[str, float]:
-    rendered = np.load(run / "cache" / "rendered_inference.npy").astype(np.float32)
+    rendered, real, instance = cached_inference(run, instance_dir)
     masks = np.load(run / "cache" / "inference_masks.npz")
-    instance = instance_at_width(instance_dir, rendered.shape[2])
-    real = np.stack([v.image() for v in instance.inference]).astype(np.float32)
     changed = np.stack([v.gt_mask() for v in instance.inference]) >= THRESHOLD
     unchanged = ~changed
     out = {"PSNR unchanged (dB)": float(-10 * np.log10(((rendered - real) ** 2)[unchanged].mean()))}

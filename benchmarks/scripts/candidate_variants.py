@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from _results import inference_miou, instance_at_width, variant_table_main
+from _results import baseline_and_fs_miou, cached_inference, inference_miou, variant_table_main
 
 from splatkit.change import render_views
 from splatkit.datasets.paslcd import load_instance
@@ -35,15 +35,12 @@ SPLATKIT_BLOCK = EfficientNetLite0Extractor.block
 
 
 def scores(run: Path, instance_dir: Path, extractors: dict[int, EfficientNetLite0Extractor]) -> dict[str, float]:
-    rendered = np.load(run / "cache" / "rendered_inference.npy").astype(np.float32)
+    rendered, real, instance = cached_inference(run, instance_dir)
     n, h, w, _ = rendered.shape
-    instance = instance_at_width(instance_dir, w)
-    real = np.stack([v.image() for v in instance.inference]).astype(np.float32)
     out = {}
     by_block = {block: candidate_masks(rendered, real, extractor) for block, extractor in extractors.items()}
     for block, masks in by_block.items():
-        out[f"FD block {block}"] = inference_miou(masks.feature_diff, instance)
-        out[f"F&S block {block}"] = inference_miou(masks.combined >= THRESHOLD, instance)
+        out.update(baseline_and_fs_miou(masks, instance, f"block {block}"))
     full = load_instance(instance_dir)
     rendered_full, _, _ = render_views(Gaussians.load_ply(run / "cache" / "reference.ply"),
                                        [v.camera for v in full.inference])

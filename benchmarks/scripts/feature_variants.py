@@ -22,13 +22,12 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
-from _results import inference_miou, instance_at_width, variant_table_main
+from _results import baseline_and_fs_miou, cached_inference, variant_table_main
 
-from splatkit.features import EfficientNetLite0Extractor, _resolve_efficientnet_weights
-from splatkit.masks import THRESHOLD, candidate_masks
+from splatkit.features import INPUT_SIZE, EfficientNetLite0Extractor, _resolve_efficientnet_weights
+from splatkit.masks import candidate_masks
 
 
 @dataclass(eq=False)
@@ -37,7 +36,7 @@ class Variant:
 
     name: str
     features: Callable[[torch.Tensor], torch.Tensor]
-    input_size: int = 518
+    input_size: int = INPUT_SIZE
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         return self.features(images)
@@ -66,14 +65,10 @@ def variants(weights: Path) -> list[Variant]:
 
 
 def scores(run: Path, instance_dir: Path, extractors: list[Variant]) -> dict[str, float]:
-    rendered = np.load(run / "cache" / "rendered_inference.npy").astype(np.float32)
-    instance = instance_at_width(instance_dir, rendered.shape[2])
-    real = np.stack([v.image() for v in instance.inference]).astype(np.float32)
+    rendered, real, instance = cached_inference(run, instance_dir)
     out = {}
     for variant in extractors:
-        masks = candidate_masks(rendered, real, variant)
-        out[f"FD {variant.name}"] = inference_miou(masks.feature_diff, instance)
-        out[f"F&S {variant.name}"] = inference_miou(masks.combined >= THRESHOLD, instance)
+        out.update(baseline_and_fs_miou(candidate_masks(rendered, real, variant), instance, variant.name))
     return out
 
 

@@ -16,6 +16,8 @@ from scipy.spatial import ConvexHull
 from splatkit.cameras import Camera
 from splatkit.cli import main as cli_main
 from splatkit.datasets import load_mask, read_model
+from splatkit.datasets.images import to_uint8
+from splatkit.datasets.paslcd import load_instance
 from splatkit.synth import SUITES, build_scene, change_mask, generate_scene, generate_suite
 from splatkit.synth.generate import SuiteConfig
 from splatkit.synth.render import Tracer, render_image
@@ -172,3 +174,27 @@ def test_a_larger_size_renders_the_same_capture(tiny_suite, tmp_path):
             [c["type"] for c in truth]
     with pytest.raises(ValueError, match="no scene.*Nowhere"):
         generate_suite("tiny", tmp_path, scenes=["Nowhere"])
+
+
+def test_rebuilt_scene_and_recorded_lighting_reproduce_an_inference_photo(tiny_suite):
+    from splatkit.synth import rebuild_scene
+
+    instance = tiny_suite / "Tiny" / "Instance_1"
+    scene, meta = rebuild_scene(instance, SUITES["tiny"])
+    lighting = Lighting.from_json(meta["lighting"]["inference"])
+    assert lighting.to_json() == meta["lighting"]["inference"]
+    view = load_instance(instance).inference[0]
+    camera, photo = view.camera, view.image() * 255
+    again = to_uint8(render_image(Tracer(scene.post, scene.sky), lighting, camera).image).astype(np.float32)
+    # Only the lighting's rounding to 4 decimals in scene.json separates the two.
+    assert np.abs(again - photo).mean() < 0.5
+    # The pre-change scene differs where the changes are.
+    before = to_uint8(render_image(Tracer(scene.pre, scene.sky), lighting, camera).image).astype(np.float32)
+    assert np.abs(before - photo).max() > 50
+
+
+def test_rebuild_scene_refuses_another_suite_configuration(tiny_suite):
+    from splatkit.synth import rebuild_scene
+
+    with pytest.raises(ValueError, match="suite configuration"):
+        rebuild_scene(tiny_suite / "Tiny" / "Instance_1", SUITES["paslcd-like"])

@@ -63,12 +63,14 @@ def baseline_and_fs_miou(masks: CandidateMasks, instance: Instance, label: str) 
 
 
 def variant_table_main(
-    argv: Sequence[str], doc: str, script: str, marker: str, scores: Callable[[Path, Path], dict[str, float]]
+    argv: Sequence[str], doc: str, script: str, marker: str, scores: Callable[[Path, Path], dict[str, float]],
+    value: str = "mIoU",
 ) -> int:
     """``main`` of a script that scores variants per instance: ``RUNS SUITE OUT.md`` in ``argv``.
 
-    ``scores(run, instance_dir)`` gives one instance's ``{variant: mIoU}``; the means over the
-    instances and the per-instance table go to ``OUT.md`` behind the exact command.
+    ``scores(run, instance_dir)`` gives one instance's ``{variant: score}`` (``value`` names the
+    score); the means over the instances and the per-instance table go to ``OUT.md`` behind the
+    exact command.
     """
     if len(argv) != 3:
         print(doc)
@@ -81,9 +83,9 @@ def variant_table_main(
         rows.append(row)
     df = pd.DataFrame(rows)
     mean = df.drop(columns=["scene", "instance"]).mean()
-    summary = pd.DataFrame({"variant": mean.index, "mean mIoU": mean.to_numpy()}).round(4)
+    summary = pd.DataFrame({"variant": mean.index, f"mean {value}": mean.to_numpy()}).round(4)
     write_result(out, script, argv,
-                 f"Per-view mIoU over the {len(df)} instances (no training: 3DGS_ref's cached renders at the "
+                 f"Per-view {value} over the {len(df)} instances (no training: 3DGS_ref's cached renders at the "
                  f"inference poses).\n\n{to_markdown(summary)}\n\n## Per instance\n\n{to_markdown(df.round(3))}")
     print(to_markdown(summary))
     return 0

@@ -5,7 +5,7 @@ Scenes are built from trimesh primitives (:mod:`.shapes`) with solid procedural 
 (:mod:`.capture`) with an Open3D ray tracer (:mod:`.render`) and written by :mod:`.generate`.
 """
 
-from .generate import SUITES, change_mask, generate_scene, generate_suite
+from .generate import SUITES, change_mask, generate_scene, generate_suite, rebuild_scene
 from .scene import PASLCD_SCENES, build_scene, random_lighting
 
 __all__ = [
@@ -16,4 +16,5 @@ __all__ = [
     "generate_scene",
     "generate_suite",
     "random_lighting",
+    "rebuild_scene",
 ]

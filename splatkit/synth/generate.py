@@ -122,9 +122,7 @@ def _observations(tracer: Tracer, cams: list[Camera], points: np.ndarray) -> dic
     return out
 
 
-def generate_scene(name: str, out, config: SuiteConfig, *, seed: int = 0, size=None, bar=None) -> list[Path]:
-    """Generate all instances of one scene into ``out/<name>/Instance_k``; returns their paths."""
-    size = tuple(size or config.size)
+def _scene_and_rng(name: str, config: SuiteConfig, seed: int) -> tuple[Scene, np.random.Generator]:
     rng = np.random.default_rng([seed, zlib.crc32(name.encode())])  # scenes do not depend on each other
     scene = build_scene(
         name,
@@ -132,6 +130,41 @@ def generate_scene(name: str, out, config: SuiteConfig, *, seed: int = 0, size=N
         change_types=None if config.change_types is None else list(config.change_types),
         n_items=config.n_items,
     )
+    return scene, rng
+
+
+def rebuild_scene(instance_dir, config: SuiteConfig | None = None) -> tuple[Scene, dict]:
+    """The generator's scene of a written instance, and its ``scene.json``.
+
+    Parameters
+    ----------
+    instance_dir : path
+        An instance folder written by :func:`generate_scene`.
+    config : SuiteConfig, optional
+        The suite it belongs to (default ``SUITES["paslcd-like"]``; the scene's layout depends on
+        its change types and item count).
+
+    Raises
+    ------
+    ValueError
+        The folder was written by another generator version, or the rebuilt scene differs from the
+        recorded one (another suite configuration).
+    """
+    meta = json.loads((Path(instance_dir) / "scene.json").read_text())
+    if meta.get("generator") != "splatkit.synth" or meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{instance_dir}: scene.json is not from this generator (format {FORMAT_VERSION})")
+    scene, _ = _scene_and_rng(meta["scene"], config or SUITES["paslcd-like"], meta["seed"])
+    if (len(scene.pre), len(scene.post)) != (meta["n_objects_pre"], meta["n_objects_post"]):
+        raise ValueError(f"{instance_dir}: the rebuilt scene has {len(scene.pre)} / {len(scene.post)} objects "
+                         f"before / after, scene.json {meta['n_objects_pre']} / {meta['n_objects_post']}: "
+                         "pass the suite configuration it was generated with")
+    return scene, meta
+
+
+def generate_scene(name: str, out, config: SuiteConfig, *, seed: int = 0, size=None, bar=None) -> list[Path]:
+    """Generate all instances of one scene into ``out/<name>/Instance_k``; returns their paths."""
+    size = tuple(size or config.size)
+    scene, rng = _scene_and_rng(name, config, seed)
     pre, post = Tracer(scene.pre, scene.sky), Tracer(scene.post, scene.sky)
     light_inf = random_lighting(rng, scene)
     inference = _pick_inference(scene, pre, post, rng, size, config.n_inference)

@@ -86,6 +86,10 @@ class Light:
             "color": np.round(self.color, 4).tolist(),
         }
 
+    @classmethod
+    def from_json(cls, d: dict) -> Light:
+        return cls(d["kind"], np.asarray(d["vector"], float), np.asarray(d["color"], float))
+
 
 @dataclass(frozen=True)
 class Lighting:
@@ -94,6 +98,11 @@ class Lighting:
 
     def to_json(self) -> dict:
         return {"ambient": np.round(self.ambient, 4).tolist(), "lights": [lt.to_json() for lt in self.lights]}
+
+    @classmethod
+    def from_json(cls, d: dict) -> Lighting:
+        """The lighting a ``scene.json`` records (values rounded to 4 decimals by :meth:`to_json`)."""
+        return cls(np.asarray(d["ambient"], float), tuple(Light.from_json(lt) for lt in d["lights"]))
 
 
 @dataclass

@@ -18,7 +18,7 @@ from splatkit.cli import main as cli_main
 from splatkit.datasets import load_mask, read_model
 from splatkit.datasets.images import to_uint8
 from splatkit.datasets.paslcd import load_instance
-from splatkit.synth import SUITES, build_scene, change_mask, generate_scene, generate_suite
+from splatkit.synth import SUITES, build_scene, change_mask, generate_scene, generate_suite, rebuild_scene
 from splatkit.synth.generate import SuiteConfig
 from splatkit.synth.render import Tracer, render_image
 from splatkit.synth.scene import Light, Lighting, SceneObject
@@ -177,8 +177,6 @@ def test_a_larger_size_renders_the_same_capture(tiny_suite, tmp_path):
 
 
 def test_rebuilt_scene_and_recorded_lighting_reproduce_an_inference_photo(tiny_suite):
-    from splatkit.synth import rebuild_scene
-
     instance = tiny_suite / "Tiny" / "Instance_1"
     scene, meta = rebuild_scene(instance, SUITES["tiny"])
     lighting = Lighting.from_json(meta["lighting"]["inference"])
@@ -194,7 +192,5 @@ def test_rebuilt_scene_and_recorded_lighting_reproduce_an_inference_photo(tiny_s
 
 
 def test_rebuild_scene_refuses_another_suite_configuration(tiny_suite):
-    from splatkit.synth import rebuild_scene
-
     with pytest.raises(ValueError, match="suite configuration"):
         rebuild_scene(tiny_suite / "Tiny" / "Instance_1", SUITES["paslcd-like"])

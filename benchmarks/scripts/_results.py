@@ -49,6 +49,17 @@ def cached_inference(run: Path, instance_dir: Path) -> tuple[np.ndarray, np.ndar
     return rendered, real, instance
 
 
+def changed_pixels(instance: Instance) -> np.ndarray:
+    """(B, H, W) bool: the pixels the inference views' ground truth calls changed."""
+    return np.stack([v.gt_mask() for v in instance.inference]) >= THRESHOLD
+
+
+def psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> float:
+    """PSNR (dB) of images in [0, 1], over the pixels ``where`` ((B, H, W) bool) is true, or all."""
+    squared_error = (np.asarray(a) - np.asarray(b)) ** 2
+    return float(-10 * np.log10((squared_error if where is None else squared_error[where]).mean()))
+
+
 def inference_miou(masks: np.ndarray, instance: Instance) -> float:
     """Mean IoU of (B, H, W) masks (>= 0.5 is change) against the inference views' ground truth."""
     names = [v.name for v in instance.inference]

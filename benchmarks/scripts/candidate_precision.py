@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _results import cached_inference, suite_runs, write_result
+from _results import cached_inference, changed_pixels, psnr, suite_runs, write_result
 
 from splatkit.masks import THRESHOLD
 from splatkit.metrics import to_markdown
@@ -27,9 +27,9 @@ from splatkit.metrics import to_markdown
 def stats(run: Path, instance_dir: Path) -> dict[str, float]:
     rendered, real, instance = cached_inference(run, instance_dir)
     masks = np.load(run / "cache" / "inference_masks.npz")
-    changed = np.stack([v.gt_mask() for v in instance.inference]) >= THRESHOLD
+    changed = changed_pixels(instance)
     unchanged = ~changed
-    out = {"PSNR unchanged (dB)": float(-10 * np.log10(((rendered - real) ** 2)[unchanged].mean()))}
+    out = {"PSNR unchanged (dB)": psnr(rendered, real, unchanged)}
     for label, key in (("M_S", "structure"), ("M_F", "feature"), ("M_FS", "combined")):
         marked = masks[key] >= THRESHOLD
         out[f"{label} FP rate"] = float(marked[unchanged].mean())

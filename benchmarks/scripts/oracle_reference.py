@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from _results import cached_inference, inference_miou, variant_table_main
+from _results import cached_inference, changed_pixels, inference_miou, psnr, variant_table_main
 from PIL import Image
 
 from splatkit.datasets.images import to_uint8
@@ -43,12 +43,12 @@ def oracle_renders(instance_dir: Path, size: tuple[int, int]) -> np.ndarray:
 
 def scores(run: Path, instance_dir: Path, extractor) -> dict[str, float]:
     rendered, real, instance = cached_inference(run, instance_dir)
-    unchanged = np.stack([v.gt_mask() for v in instance.inference]) < THRESHOLD
+    unchanged = ~changed_pixels(instance)
     out = {}
     for label, ren in (("3DGS_ref", rendered), ("oracle", oracle_renders(instance_dir, real.shape[2:0:-1]))):
         masks = candidate_masks(ren, real, extractor)
         no_blur = np.stack([ssim_map(r, p) <= THRESHOLD for r, p in zip(ren, real)])
-        out[f"PSNR unchanged (dB), {label}"] = float(-10 * np.log10(((ren - real) ** 2)[unchanged].mean()))
+        out[f"PSNR unchanged (dB), {label}"] = psnr(ren, real, unchanged)
         out[f"M_S unchanged marked, {label}"] = float((masks.structure >= THRESHOLD)[unchanged].mean())
         out[f"M_S unchanged marked, {label}, no blur"] = float(no_blur[unchanged].mean())
         out[f"FD mIoU, {label}"] = inference_miou(masks.feature_diff, instance)

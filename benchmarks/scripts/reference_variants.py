@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from _results import baseline_and_fs_miou, write_result
+from _results import baseline_and_fs_miou, changed_pixels, psnr, write_result
 
 from splatkit.change import DetectConfig, compare, fit_reference, render_views
 from splatkit.datasets.paslcd import load_instance
@@ -38,16 +38,11 @@ VARIANTS = {
 }
 
 
-def psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> float:
-    se = (a - b) ** 2
-    return float(-10 * np.log10(se[where].mean() if where is not None else se.mean()))
-
-
 def rows(instance_dir: Path, extractor) -> list[dict]:
     instance = load_instance(instance_dir, downscale=2)
     real = np.stack([v.image() for v in instance.inference]).astype(np.float32)
     ref_real = np.stack([v.image() for v in instance.reference]).astype(np.float32)
-    unchanged = np.stack([v.gt_mask() for v in instance.inference]) < THRESHOLD
+    unchanged = ~changed_pixels(instance)
     out = []
     for name, config in VARIANTS.items():
         start = time.perf_counter()

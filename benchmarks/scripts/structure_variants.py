@@ -25,7 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from _results import cached_inference, inference_miou, variant_table_main
+from _results import cached_inference, changed_pixels, inference_miou, variant_table_main
 from scipy.ndimage import gaussian_filter
 
 from splatkit.masks import THRESHOLD, blur_sigma, gaussian_blur3, ssim_map
@@ -78,7 +78,7 @@ def structure_masks(rendered: np.ndarray, real: np.ndarray) -> dict[str, np.ndar
 def scores(run: Path, instance_dir: Path) -> dict[str, float]:
     rendered, real, instance = cached_inference(run, instance_dir)
     feature = np.load(run / "cache" / "inference_masks.npz")["feature"]
-    changed = np.stack([v.gt_mask() for v in instance.inference]) >= THRESHOLD
+    changed = changed_pixels(instance)
     out = {}
     for name, m_s in structure_masks(rendered, real).items():
         out[f"F&S mIoU, {name}"] = inference_miou((feature * m_s) >= THRESHOLD, instance)

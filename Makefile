@@ -20,8 +20,10 @@ test: env
 	@$(BIN)/python -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
+# ruff on everything Python; mypy on the library (lenient settings in pyproject.toml).
 lint: env
-	$(BIN)/ruff check splatkit tests notebooks/make_notebooks.py benchmarks/scripts
+	$(BIN)/ruff check splatkit tests notebooks/make_notebooks.py
+	$(BIN)/mypy splatkit
 
 lab: env
 	$(BIN)/jupyter lab --notebook-dir=notebooks

@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import numpy.typing as npt
 
 #: COLMAP camera models that are plain pinholes (no distortion).
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
@@ -136,10 +137,10 @@ class Camera:
     @classmethod
     def look_at(
         cls,
-        eye: np.ndarray,
-        target: np.ndarray,
+        eye: npt.ArrayLike,
+        target: npt.ArrayLike,
         *,
-        up: np.ndarray = (0.0, 0.0, 1.0),
+        up: npt.ArrayLike = (0.0, 0.0, 1.0),
         width: int,
         height: int,
         fov_x_deg: float = 60.0,
@@ -260,9 +261,9 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
         q[1 + i] = 0.25 * s
         q[1 + j] = (R[j, i] + R[i, j]) / s
         q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    quat = np.asarray(q)
+    quat /= np.linalg.norm(quat)
+    return quat if quat[0] >= 0 else -quat
 
 
 def camera_extent(cameras: list[Camera]) -> float:

@@ -22,6 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from splatkit.errors import InputError, MissingInputError
+from splatkit.ply_checks import PLY_FIX, ply_columns, ply_indexed, ply_vertices
+
 SH_C0 = 0.28209479177387814
 
 
@@ -259,7 +262,7 @@ class Gaussians:
         from plyfile import PlyData, PlyElement
 
         path = Path(path)
-        cols = self._ply_columns()
+        cols = self.ply_columns()
         data = np.empty(len(self), dtype=[(name, "f4") for name in cols])
         for name, values in cols.items():
             data[name] = values
@@ -269,7 +272,7 @@ class Gaussians:
         os.replace(tmp, path)
         return path
 
-    def _ply_columns(self) -> dict[str, np.ndarray]:
+    def ply_columns(self) -> dict[str, np.ndarray]:
         g = self.detach().to("cpu")
         n = len(g)
         cols: dict[str, np.ndarray] = {}
@@ -299,51 +302,49 @@ class Gaussians:
 
         Raises
         ------
-        FileNotFoundError
+        MissingInputError
             The file does not exist.
-        ValueError
-            The file is not a readable PLY or lacks a required attribute.
+        InputError
+            The file is not a readable PLY, its header claims more records than the file holds, it
+            lacks a required attribute, or a vertex holds NaN, infinity or a zero rotation.
         """
-        from plyfile import PlyData
-
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such PLY file")
-        try:
-            ply = PlyData.read(str(path))
-            vertex = ply["vertex"].data
-        except Exception as err:  # plyfile raises several types for corrupt files
-            raise ValueError(f"{path}: not a readable PLY file ({err})") from err
-        names = set(vertex.dtype.names)
+            raise MissingInputError(f"{path}: no such PLY file")
+        vertex = ply_vertices(path)
+        names = set(vertex.dtype.names or ())
         required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", *(f"scale_{i}" for i in range(3)),
                     *(f"rot_{i}" for i in range(4))]
         missing = [r for r in required if r not in names]
         if missing:
-            raise ValueError(
-                f"{path}: not a 3DGS PLY, missing vertex attributes {missing} (expected the standard 3DGS layout: "
-                "x y z f_dc_0..2 f_rest_* opacity scale_0..2 rot_0..3)"
-            )
+            raise InputError(f"{path}: not a 3DGS PLY, missing vertex attributes {missing}; {PLY_FIX}")
         n = len(vertex)
-        n_rest = sum(1 for name in names if name.startswith("f_rest_"))
+        n_rest = ply_indexed(path, names, "f_rest_")
         if n_rest % 3 or (n_rest // 3 + 1) not in (1, 4, 9, 16):
-            raise ValueError(f"{path}: {n_rest} f_rest attributes; expected 0, 9, 24 or 45")
-        n_change = sum(1 for name in names if name.startswith("change_") and name != "change_opacity")
+            raise InputError(f"{path}: {n_rest} f_rest attributes; expected 0, 9, 24 or 45; {PLY_FIX}")
+        n_change = ply_indexed(path, names, "change_")
+        if n_change and "change_opacity" not in names:
+            raise InputError(f"{path}: has change_* attributes but no change_opacity; {PLY_FIX}")
+        if n_change and (round(math.sqrt(n_change)) ** 2 != n_change or n_change > 16):
+            raise InputError(f"{path}: {n_change} change_* attributes; expected 1, 4, 9 or 16; {PLY_FIX}")
 
         def stack(keys):
-            return torch.tensor(np.stack([np.asarray(vertex[k], dtype=np.float32) for k in keys], axis=1),
-                                device=device)
+            return torch.from_numpy(ply_columns(path, vertex, keys)).to(device)
 
+        quats = stack([f"rot_{i}" for i in range(4)])
+        zero = (quats.abs().sum(1) == 0).nonzero()
+        if len(zero):
+            raise InputError(f"{path}: vertex {int(zero[0])} has a zero rotation quaternion (rot_0..3 all 0), as "
+                             f"have {len(zero)} of {n} vertices: it cannot be normalised; {PLY_FIX}")
         rest = stack([f"f_rest_{i}" for i in range(n_rest)]) if n_rest else torch.zeros(n, 0, device=device)
         change = change_opacity = None
         if n_change:
-            if "change_opacity" not in names:
-                raise ValueError(f"{path}: has change_* attributes but no change_opacity")
             change = stack([f"change_{i}" for i in range(n_change)])
             change_opacity = stack(["change_opacity"])[:, 0]
         return cls(
             means=stack(["x", "y", "z"]),
             log_scales=stack([f"scale_{i}" for i in range(3)]),
-            quats=stack([f"rot_{i}" for i in range(4)]),
+            quats=quats,
             opacity_logits=stack(["opacity"])[:, 0],
             sh_dc=stack([f"f_dc_{i}" for i in range(3)]),
             sh_rest=rest.reshape(n, 3, n_rest // 3).transpose(1, 2).contiguous(),

@@ -3,7 +3,7 @@
 SfM triangulates points only where features match, so a 360° room reconstructed from photos has
 points on its furniture and few on its bare walls; 3DGS then never grows Gaussians over the walls
 in a short schedule, and every wall pixel of an inference view looks changed
-(``benchmarks/results/sfm_init_diagnosis.md``). This module fills such surfaces the way a plane
+(docs/DESIGN.md, "What the diagnostics taught"). This module fills such surfaces the way a plane
 would: per reference view, the inverse depths of the visible sparse points are interpolated
 linearly over their Delaunay triangulation in the image (exact for a planar surface, whose
 inverse depth is affine in the pixel coordinates), the interpolated pixels are lifted to 3D, and

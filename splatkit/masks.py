@@ -7,7 +7,7 @@ Conventions
 - Feature maps are (d, h, w) per image or (B, d, h, w) per batch, numpy or torch.
 - Masks are float32 numpy arrays in [0, 1]: (H, W) per image, (B, H, W) per batch.
 
-The masks (paper Sec. 3.3, ``DESIGN.md`` "Method facts"):
+The masks (paper Sec. 3.3, ``docs/DESIGN.md`` "Method facts"):
 
 - ``D`` = sum over channels of |f_ren - f_inf| on the feature grid, min-max normalised per
   image, bicubic-upsampled to the image size and clipped to [0, 1] (bicubic overshoots).
@@ -20,6 +20,7 @@ The masks (paper Sec. 3.3, ``DESIGN.md`` "Method facts"):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,10 +32,10 @@ from PIL import Image
 from scipy.ndimage import convolve1d
 from skimage.metrics import structural_similarity
 
+from splatkit.errors import InputError, MissingInputError
+from splatkit.eval import THRESHOLD
 from splatkit.features import FeatureExtractor
 
-#: Every threshold of the method: the midpoint of the [0, 1] change range (no labels to tune on).
-THRESHOLD = 0.5
 #: Range of the authors' blur sigma, drawn uniformly per view.
 BLUR_SIGMA_RANGE = (0.1, 2.0)
 #: File types read as masks.
@@ -310,27 +311,71 @@ def read_mask(path: str | Path) -> np.ndarray:
     255 when the maximum is <= 255 (8-bit range, also when saved as 16 bit) and by 65535 above
     (16-bit range), so an 8-bit prediction binarised at 0.5 means ``>= 128``.
     Colour images use the maximum over RGB (any coloured pixel marks change); alpha is ignored.
-    ``.npy`` files hold a float (H, W) map in [0, 1].
+    ``.npy`` files hold a float (H, W) map in [0, 1] (NaN reads as 0); pickled arrays are refused.
+
+    Raises
+    ------
+    MissingInputError
+        The file does not exist.
+    InputError
+        The file cannot be decoded, or holds no (H, W) image of at least one pixel.
     """
     path = Path(path)
-    if path.suffix.lower() == ".npy":
-        arr = np.load(path)
-    else:
-        with Image.open(path) as img:
-            arr = np.array(img)
+    if not path.is_file():
+        raise MissingInputError(f"mask file not found: {path}")
+    arr = _load_npy(path) if path.suffix.lower() == ".npy" else _load_mask_image(path)
     if arr.ndim == 3:
         arr = arr[..., :3].max(axis=-1)
-    if arr.ndim != 2:
-        raise ValueError(f"{path}: expected a single-channel or RGB mask, got array shape {arr.shape}")
+    if arr.ndim != 2 or arr.size == 0:
+        raise InputError(f"{path}: expected a single-channel or RGB mask of at least 1x1 pixels, got array shape "
+                         f"{arr.shape}")
     if arr.dtype == bool:
         return arr.astype(np.float32)
     if np.issubdtype(arr.dtype, np.integer):
-        top = int(arr.max()) if arr.size else 0
+        top = int(arr.max())
         # A wide image whose values stay <= 255 is an 8-bit mask saved wide (0/255), not a
         # near-empty 16-bit map.
         scale = 1.0 if top <= 1 else (255.0 if top <= 255 else 65535.0)
         return (arr.astype(np.float32) / scale).clip(0.0, 1.0)
-    return np.nan_to_num(arr.astype(np.float32)).clip(0.0, 1.0)
+    with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 becomes inf, clipped to 1
+        return np.nan_to_num(arr.astype(np.float32)).clip(0.0, 1.0)
+
+
+def _load_mask_image(path: Path) -> np.ndarray:
+    """Pixels of a mask image; alpha and other extra bands are dropped before the colour maximum."""
+    from splatkit.datasets.images import DECODE_ERRORS
+
+    try:
+        with Image.open(path) as img:
+            if img.mode in ("LA", "La", "PA"):
+                img = img.getchannel(0)
+            elif img.mode not in ("1", "L", "P", "I", "I;16", "I;16L", "I;16B", "F", "RGB", "RGBA"):
+                img = img.convert("RGB")  # CMYK, YCbCr, LAB, HSV: compare colours, not raw bands
+            return np.array(img)
+    except DECODE_ERRORS as err:
+        raise InputError(f"cannot read mask {path}: {err}; re-export it or remove it from the folder") from err
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    """A numeric ``.npy`` array; its header's shape is checked against the file size before loading."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0
+            shape, _, dtype = read_header(f)
+            data_bytes = Path(path).stat().st_size - f.tell()
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as err:
+        raise InputError(f"{path}: not a readable .npy file ({err}); save it with numpy.save") from err
+    if dtype.hasobject or dtype.kind not in "biuf":
+        raise InputError(f"{path}: holds {dtype} values; a mask .npy must hold numbers (pickled objects are refused)")
+    if math.prod(shape) * dtype.itemsize > data_bytes:
+        raise InputError(f"{path}: the header claims a {shape} {dtype} array but the file holds only {data_bytes} "
+                         "bytes of data: it is truncated; save it again")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise InputError(f"{path}: not a readable .npy file ({err}); save it with numpy.save") from err
 
 
 def resize_nearest(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -346,21 +391,22 @@ def index_by_stem(directory: str | Path, suffixes: Sequence[str] = MASK_SUFFIXES
 
     Raises
     ------
-    FileNotFoundError
+    MissingInputError
         The folder does not exist.
-    ValueError
+    InputError
         Two files share a stem (``a.png`` and ``a.jpg``): which one is meant is ambiguous.
     """
     directory = Path(directory)
     if not directory.is_dir():
-        raise FileNotFoundError(f"mask folder {directory} does not exist")
+        raise MissingInputError(f"mask folder {directory} does not exist")
     found: dict[str, Path] = {}
     for path in sorted(directory.iterdir()):
         if not path.is_file() or path.suffix.lower() not in suffixes:
             continue
         if path.stem in found:
-            raise ValueError(
-                f"{directory}: two masks for stem {path.stem!r}: {found[path.stem].name}, {path.name}"
+            raise InputError(
+                f"{directory}: two masks for stem {path.stem!r}: {found[path.stem].name}, {path.name}; "
+                "remove one of them"
             )
         found[path.stem] = path
     return found
@@ -386,15 +432,18 @@ def load_external_masks(directory: str | Path, names: list[str], size: tuple[int
 
     Raises
     ------
-    FileNotFoundError
+    MissingInputError
         The folder is missing, or holds no mask for some views (their stems are named).
+    InputError
+        A mask cannot be read, or two files share a stem.
     """
     found = index_by_stem(directory)
     stems = [Path(name).stem for name in names]
     missing = [s for s in stems if s not in found]
     if missing:
-        raise FileNotFoundError(
-            f"{directory}: no mask for {len(missing)} of {len(stems)} views: {', '.join(missing)}"
+        raise MissingInputError(
+            f"{directory}: no mask for {len(missing)} of {len(stems)} views: {', '.join(missing)}; add a mask "
+            "file named after each view (e.g. test_001.png for test_001.jpg)"
         )
     out = np.zeros((len(stems), *size), np.float32)
     for i, stem in enumerate(stems):

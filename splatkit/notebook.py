@@ -24,7 +24,7 @@ Relative folders in these variables are taken relative to the repository root: a
 
 Full mode on the synthetic suite uses the suite benchmark's settings (:data:`FULL_ITERATIONS`,
 :data:`FULL_DOWNSCALE`, :data:`FULL_MAX_GAUSSIANS`): the paper's iteration counts would take about 16 min
-per instance and variant on a 2-core CPU (``benchmarks/results/detect_paper_settings.md``).
+per instance and variant on a 2-core CPU (benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import pandas as pd
 
 from splatkit.change import DetectConfig, Pipeline, PipelineResult, render_masks
 from splatkit.datasets.paslcd import Instance, iter_instance_dirs, load_instance
-from splatkit.metrics import evaluate_masks, summarize
+from splatkit.eval import evaluate_masks, summarize
 
 SMOKE_ENV = "SPLATKIT_SMOKE"
 RUNS_ENV = "SPLATKIT_NOTEBOOK_RUNS"
@@ -465,7 +465,7 @@ def continuous_scores(run: Run) -> list[dict]:
     Feature Diff scores with M_F (the normalised feature difference, 0 below 0.5); Ours with the rendered
     change map times the alpha filter. Used for MAD-Real (Table 1).
     """
-    from splatkit.metrics import pooled_auroc
+    from splatkit.eval import pooled_auroc
 
     r, views = run.result, run.instance.inference
     gts = gt_masks(views)
@@ -642,7 +642,7 @@ def pointcloud_figure(pointcloud_ply, lineset_ply, true_boxes=None, *, views=((9
     pointcloud_ply, lineset_ply : path
         Files of ``splatkit export --format pointcloud`` / ``instances`` (read with Open3D, as a viewer would).
     true_boxes : list of dict, optional
-        :func:`splatkit.export.true_change_boxes`, drawn dashed grey.
+        :func:`splatkit.change_instances.true_change_boxes`, drawn dashed grey.
     views : sequence of (elevation, azimuth)
         One matplotlib 3D panel per view, in degrees (default: top-down and oblique).
     max_points : int

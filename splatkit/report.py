@@ -23,8 +23,8 @@ import pandas as pd
 from splatkit.change import DetectConfig, PipelineResult, render_masks
 from splatkit.datasets.images import save_image, save_mask
 from splatkit.datasets.paslcd import Instance
+from splatkit.eval import THRESHOLD, evaluate_masks, summarize, to_markdown
 from splatkit.io import write_json_atomic
-from splatkit.metrics import evaluate_masks, summarize, to_markdown
 
 GRID_COLUMNS = ("inference", "rendered ref", "M_S", "M_F", "M_FS", "ours", "gt")
 
@@ -34,7 +34,7 @@ def method_predictions(result: PipelineResult, instance: Instance, config: Detec
     cams = [v.camera for v in instance.inference]
     preds = {
         "Feature Diff": result.inf_masks.feature_diff,
-        "Per-view F&S": (result.inf_masks.combined >= 0.5).astype(np.float32),
+        "Per-view F&S": (result.inf_masks.combined >= THRESHOLD).astype(np.float32),
         "Change-3DGS": render_masks(result.g_change, cams, alpha_filter=False, backend=config.backend).binary,
     }
     if result.ref_masks is not None:
@@ -95,7 +95,7 @@ def write_outputs(result: PipelineResult, instance: Instance, run_dir: str | os.
     stems = [Path(v.name).stem for v in instance.inference]
     m = result.inf_masks
     for i, (stem, view) in enumerate(zip(stems, instance.inference)):
-        save_mask(run / "masks" / "binary" / f"{stem}.png", result.maps.binary[i] >= 0.5)
+        save_mask(run / "masks" / "binary" / f"{stem}.png", result.maps.binary[i] >= THRESHOLD)
         save_image(run / "masks" / "continuous" / f"{stem}.png", _gray(result.maps.change[i]))
         for kind in ("feature", "structure", "combined", "feature_diff"):
             save_image(run / "candidates" / kind / f"{stem}.png", _gray(getattr(m, kind)[i]))
@@ -116,7 +116,7 @@ def write_outputs(result: PipelineResult, instance: Instance, run_dir: str | os.
         "n_gaussians": len(result.g_final),
         "stage_seconds": {k: round(v, 2) for k, v in result.stage_seconds.items()},
         "empty_candidate_views": int(m.is_empty(config.masks if len(config.masks) <= 2 else "fs").sum()),
-        "config": dict(vars(config.resolved(instance))),
+        "config": config.resolved(instance).to_dict(),
     }
     summary["psnr"] = render_quality(result, instance, config)
     table = evaluate_run(result, instance, config)

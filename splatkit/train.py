@@ -10,6 +10,10 @@ Densification follows 3DGS: the mean view-space gradient of each Gaussian (accum
 views where it was visible) is compared with ``densify_grad_threshold``. The gradient is measured
 in 3DGS's normalised device units, i.e. the pixel-space gradient times ``(W/2, H/2)``, so the
 paper's threshold 2e-4 applies unchanged (gsplat does the same).
+
+Training runs on ``TrainConfig.device``: the Gaussians, images, targets, losses, densification
+statistics and Adam state live there, and the fitted model comes back on the device the initial
+Gaussians came from (so a CPU pipeline can ask for ``device="cuda"`` and read the result as before).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from splatkit.cameras import Camera, camera_extent
+from splatkit.errors import ConfigError
 from splatkit.gaussians import Gaussians, logit
 from splatkit.losses import photometric_loss, psnr
 from splatkit.raster import change_stream, rasterize, resolve_backend
@@ -33,7 +38,7 @@ from splatkit.raster.projection import quat_to_rotmat
 
 @dataclass
 class TrainConfig:
-    """Optimiser settings; defaults are the 3DGS paper's and DESIGN.md's."""
+    """Optimiser settings; defaults are the 3DGS paper's (docs/DESIGN.md)."""
 
     iterations: int = 7000
     position_lr_init: float = 1.6e-4
@@ -65,7 +70,7 @@ class TrainConfig:
     # oversized-Gaussian pruning (screen > max_screen_size, world > max_world_size x extent) stops:
     # it relies on regrowth to replace what it removes, and a capped model cannot regrow (3DGS_ref,
     # Cantina, 120x68, budget 8160 Gaussians: 28.0 dB on the training views at step 2900, then 20.3 dB
-    # at step 5000 with that pruning, 28.8 dB without; benchmarks/results/budget_pruning.md).
+    # at step 5000 with that pruning, 28.8 dB without; docs/DESIGN.md, "What the diagnostics taught").
     max_gaussians: int | None = None
     # Steps the model has already been trained with this schedule: the run takes steps
     # start_step + 1 .. start_step + iterations, so the position learning rate, the densification
@@ -74,6 +79,40 @@ class TrainConfig:
     start_step: int = 0
     seed: int = 0
     backend: str = "auto"
+    # "cpu", "cuda" (or "cuda:N") or "auto" (CUDA when torch sees a GPU), see resolve_device.
+    device: str = "cpu"
+
+
+def resolve_device(name: str | torch.device) -> torch.device:
+    """The torch device that a ``device`` setting means.
+
+    Parameters
+    ----------
+    name : str or torch.device
+        ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"`` (``"cuda"`` when ``torch.cuda.is_available()``,
+        else ``"cpu"``).
+
+    Raises
+    ------
+    ConfigError
+        An unknown name, or CUDA asked for where torch has no CUDA device.
+    """
+    if isinstance(name, str) and name.strip().lower() == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name.strip().lower() if isinstance(name, str) else name)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto'; got {name!r}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto'; got {name!r}")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {name!r}: torch sees no CUDA device (torch {torch.__version__}, "
+                              f"CUDA build: {torch.version.cuda or 'no'}); use device 'cpu' or 'auto', or install "
+                              "a CUDA build of PyTorch on a machine with an NVIDIA GPU")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f"device {name!r}: only {torch.cuda.device_count()} CUDA device(s) present")
+    return device
 
 
 @dataclass
@@ -92,9 +131,19 @@ class TrainView:
     image: torch.Tensor | None
     change_target: torch.Tensor | None = None
 
+    def to(self, device: torch.device | str) -> TrainView:
+        """This view with its image and change target on ``device`` (the same object when they are there)."""
+        image = None if self.image is None else self.image.to(device)
+        target = None if self.change_target is None else self.change_target.to(device)
+        if image is self.image and target is self.change_target:
+            return self
+        return TrainView(self.camera, image, target)
+
 
 @dataclass
 class FitResult:
+    """What :func:`fit` returns: the model on the initial Gaussians' device, losses every 10 steps."""
+
     gaussians: Gaussians
     losses: list[float] = field(default_factory=list)
     n_gaussians: list[int] = field(default_factory=list)
@@ -159,7 +208,8 @@ class _Optimiser:
                 for key in ("exp_avg", "exp_avg_sq"):
                     moment = state[key][keep]
                     if appended is not None:
-                        pad = torch.zeros((len(appended), *moment.shape[1:]), dtype=moment.dtype)
+                        pad = torch.zeros((len(appended), *moment.shape[1:]), dtype=moment.dtype,
+                                          device=moment.device)
                         moment = torch.cat([moment, pad])
                     state[key] = moment
                 self.adam.state[param] = state
@@ -178,16 +228,17 @@ class _Optimiser:
 
 
 class _DensifyStats:
-    def __init__(self, n: int):
-        self.grad_sum = torch.zeros(n)
-        self.count = torch.zeros(n)
-        self.max_radius = torch.zeros(n)
+    def __init__(self, n: int, device: torch.device | str = "cpu"):
+        self.grad_sum = torch.zeros(n, device=device)
+        self.count = torch.zeros(n, device=device)
+        self.max_radius = torch.zeros(n, device=device)
 
     def add(self, means2d_grad: torch.Tensor, radii: torch.Tensor, width: int, height: int) -> None:
         # Dense updates (adding 0 / taking the max with 0 where invisible) instead of boolean
         # indexing: the same values without the gathers and scatters.
         visible = radii > 0
-        ndc_norm = (means2d_grad.detach() * torch.tensor([width / 2.0, height / 2.0])).norm(dim=-1)
+        to_ndc = torch.tensor([width / 2.0, height / 2.0], device=means2d_grad.device)
+        ndc_norm = (means2d_grad.detach() * to_ndc).norm(dim=-1)
         self.grad_sum += torch.where(visible, ndc_norm, 0.0)
         self.count += visible
         self.max_radius = torch.maximum(self.max_radius, torch.where(visible, radii.float(), 0.0))
@@ -195,9 +246,10 @@ class _DensifyStats:
 
 def _split_samples(g: Gaussians, generator: torch.Generator, n_samples: int = 2) -> Gaussians:
     """``n_samples`` Gaussians drawn inside each of ``g`` with scales / 1.6 (3DGS split)."""
-    rep = g.subset(torch.arange(len(g)).repeat(n_samples))
+    rep = g.subset(torch.arange(len(g), device=g.device).repeat(n_samples))
     scales = rep.scales.detach()
-    offsets = torch.randn(scales.shape, generator=generator) * scales
+    # Drawn on the CPU generator whatever the device: a seed gives the same splits on every device.
+    offsets = torch.randn(scales.shape, generator=generator).to(scales.device) * scales
     means = rep.means.detach() + (quat_to_rotmat(rep.quats.detach()) @ offsets[..., None])[..., 0]
     return replace(rep, means=means, log_scales=torch.log(scales / (0.8 * n_samples)))
 
@@ -251,10 +303,10 @@ def densify_and_prune(
         opt.rebuild(torch.nonzero(~split)[:, 0], appended)
         g = opt.gaussians
         grow = len(g) - (n - int(split.sum()))
-        stats.max_radius = torch.cat([stats.max_radius[~split], torch.zeros(grow)])
+        stats.max_radius = torch.cat([stats.max_radius[~split], stats.max_radius.new_zeros(grow)])
 
     prune = g.opacities.detach() < config.prune_opacity
-    if g.has_change:
+    if g.change_opacity_logits is not None:
         prune &= torch.sigmoid(g.change_opacity_logits.detach()) < config.prune_opacity
     if step > config.opacity_reset_every and prune_oversized:
         prune |= stats.max_radius > config.max_screen_size
@@ -332,6 +384,7 @@ def fit(
     views : sequence of TrainView
         Training images and, optionally, change targets.
     config : TrainConfig
+        Its ``device`` decides where the training runs (:func:`resolve_device`).
     extent : float, optional
         Scene extent; by default 1.1 x the largest camera distance from the camera centroid.
     progress : bool or str
@@ -342,26 +395,42 @@ def fit(
     Returns
     -------
     FitResult
-        The optimised Gaussians (detached) and the loss / size history (every 10 steps).
+        The optimised Gaussians (detached, on the device of ``gaussians``) and the loss / size
+        history (every 10 steps). ``callback`` sees the Gaussians on the training device.
+
+    Raises
+    ------
+    ConfigError
+        ``config.device`` or ``config.backend`` cannot be used here (no CUDA, gsplat missing, numba on CUDA).
     """
     config = config or TrainConfig()
     if not views:
         raise ValueError("fit: no training views")
     if len(gaussians) == 0:
         raise ValueError("fit: no Gaussians to optimise (empty initial point cloud)")
+    device = resolve_device(config.device)
+    if resolve_backend(config.backend, device) == "gsplat":
+        from splatkit.raster.gsplat_backend import load_gsplat
+
+        load_gsplat()  # fail before the first step, not in it
     gaussians.check_finite()  # once: the steps skip the rasterizer's per-call check
-    with _torch_threads(_training_threads(config.backend, gaussians.device)):
-        return _fit(gaussians, views, config, extent=extent, progress=progress, callback=callback)
+    home = gaussians.device
+    with _torch_threads(_training_threads(config.backend, device)):
+        result = _fit(gaussians.to(device), [v.to(device) for v in views], config, extent=extent,
+                      progress=progress, callback=callback)
+    result.gaussians = result.gaussians.to(home)
+    return result
 
 
 def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
     extent = extent if extent is not None else camera_extent([v.camera for v in views])
+    device = gaussians.device
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     opt = _Optimiser(gaussians, config, extent)
-    stats = _DensifyStats(len(gaussians))
-    background = torch.tensor(config.background, dtype=torch.float32)
+    stats = _DensifyStats(len(gaussians), device)
+    background = torch.tensor(config.background, dtype=torch.float32, device=device)
     densify = config.densify and config.train_colors
     sh_degree = min(config.sh_degree_start, config.max_sh_degree) if config.train_colors else config.max_sh_degree
     result = FitResult(gaussians)
@@ -392,18 +461,15 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
             extra={"change": change_stream(g, view.camera)} if use_change else None, backend=config.backend,
             check_finite=False, rgb=use_rgb,
         )
-        loss = torch.zeros(())
-        if use_rgb:
-            loss = loss + photometric_loss(out.rgb, view.image, config.lambda_dssim)
-        if use_change:
-            loss = loss + photometric_loss(out.extra["change"], view.change_target[None], config.lambda_dssim)
+        loss = _view_loss(out, view, config.lambda_dssim, device)
         if not loss.requires_grad:
             continue
         if not bool(torch.isfinite(loss)):
             opt.gaussians.check_finite()  # names the parameter that went non-finite, if one did
         loss.backward()
-        if densify and step < config.densify_until and out.means2d.grad is not None:
-            stats.add(out.means2d.grad, out.radii, view.camera.width, view.camera.height)
+        means2d_grad = None if out.means2d is None else out.means2d.grad
+        if densify and step < config.densify_until and means2d_grad is not None and out.radii is not None:
+            stats.add(means2d_grad, out.radii, view.camera.width, view.camera.height)
         opt.adam.step()
         opt.adam.zero_grad(set_to_none=True)
 
@@ -411,7 +477,7 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
             if step > config.densify_from and step % config.densify_every == 0:
                 budget_bound |= densify_and_prune(opt, stats, config, extent, step, generator,
                                                   prune_oversized=not budget_bound)
-                stats = _DensifyStats(len(opt.gaussians))
+                stats = _DensifyStats(len(opt.gaussians), device)
             # 3DGS saves the final model before its reset would apply, so a reset on the last step is void.
             if step % config.opacity_reset_every == 0 and step < last_step:
                 reset_opacities(opt)
@@ -427,6 +493,16 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
     return result
 
 
+def _view_loss(out, view: TrainView, lambda_dssim: float, device: torch.device) -> torch.Tensor:
+    """Photometric loss of the colour render and of the change stream, each where it was rendered."""
+    loss = torch.zeros((), device=device)
+    if out.rgb is not None and view.image is not None:
+        loss = loss + photometric_loss(out.rgb, view.image, lambda_dssim)
+    if "change" in out.extra and view.change_target is not None:
+        loss = loss + photometric_loss(out.extra["change"], view.change_target[None], lambda_dssim)
+    return loss
+
+
 @torch.no_grad()
 def evaluate(gaussians: Gaussians, views: Sequence[TrainView], *, background=(0.0, 0.0, 0.0), backend="auto"):
     """Mean PSNR (dB) and SSIM of renders against the views' images."""
@@ -434,10 +510,14 @@ def evaluate(gaussians: Gaussians, views: Sequence[TrainView], *, background=(0.
 
     if not views:
         return {"psnr": float("nan"), "ssim": float("nan"), "n_views": 0}
-    bg = torch.tensor(background, dtype=torch.float32)
+    bg = torch.tensor(background, dtype=torch.float32, device=gaussians.device)
     psnrs, ssims = [], []
     for view in views:
-        rgb = rasterize(gaussians, view.camera, background=bg, backend=backend).rgb.clamp(0, 1)
-        psnrs.append(psnr(rgb, view.image))
-        ssims.append(float(ssim(rgb, view.image)))
+        rendered = rasterize(gaussians, view.camera, background=bg, backend=backend).rgb
+        if rendered is None or view.image is None:
+            raise ValueError(f"evaluate: view {view.camera.name!r} has no image to compare with")
+        rgb = rendered.clamp(0, 1)
+        image = view.image.to(rgb.device)
+        psnrs.append(psnr(rgb, image))
+        ssims.append(float(ssim(rgb, image)))
     return {"psnr": float(np.mean(psnrs)), "ssim": float(np.mean(ssims)), "n_views": len(views)}

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
-import open3d  # noqa: F401  -- before any pycolmap import: the other order corrupts the heap
-import pytest
+import os
+
+# As the splatkit command does for its process (splatkit/commands/__init__.py): before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import open3d  # noqa: F401, E402  -- before any pycolmap import: the other order corrupts the heap
+import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")

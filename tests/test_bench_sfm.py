@@ -24,7 +24,7 @@ from splatkit.cli import build_parser, main
 from splatkit.datasets.colmap import read_model, write_text_model
 from splatkit.datasets.images import load_mask
 from splatkit.datasets.paslcd import load_instance
-from splatkit.metrics import evaluate_masks, summarize
+from splatkit.eval import evaluate_masks, summarize
 
 # Detect at 128x72 (the tiny suite's size) on images SfM can handle: at 128x72 itself the tiny
 # scene's reference reconstructs with 14 of 16 views and ~115 deg of rotation error (see test_sfm).

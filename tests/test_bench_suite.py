@@ -1,4 +1,6 @@
-"""The Table 3 aggregation of ``splatkit bench suite``."""
+"""The Table 3 aggregation of ``splatkit bench suite`` and the command on finished runs."""
+
+import json
 
 import pytest
 
@@ -23,3 +25,20 @@ def test_tables_average_and_lighting_loss():
     # Feature Diff: Instance_1 mean 0.3, Instance_2 mean 0.2 -> 33.3% loss; ours 0.5 -> 0.45: 10%.
     assert loss.loc["Feature Diff", "d_miou_pct"] == pytest.approx(100 / 3)
     assert loss.loc["Change-3DGS", "d_miou_pct"] == pytest.approx(10.0)
+
+
+def test_tabulate_only_writes_the_suite_files(tiny_suite, tmp_path, capsys):
+    from splatkit.cli import main
+
+    run = tmp_path / "Tiny" / "Instance_1"
+    run.mkdir(parents=True)
+    (run / "metrics.json").write_text(json.dumps({**summary("Tiny", "Instance_1", 0.25, 0.5),
+                                                  "stage_seconds": {"reference": 1.0}, "config": {}}))
+    assert main(["bench", "suite", str(tiny_suite), "--out", str(tmp_path), "--tabulate-only", "--quiet"]) == 0
+    assert "mIoU / F1 per scene and instance" in capsys.readouterr().out
+    record = json.loads((tmp_path / "suite.json").read_text())
+    assert record["long"][1] == {"scene": "Tiny", "instance": "Instance_1", "method": "Change-3DGS", "miou": 0.5,
+                                 "mf1": 1.0, "mean_fp": 0.0, "mean_fn": 0.0}
+    assert "git_commit" in record["provenance"] and record["stage_seconds"] == {"Tiny/Instance_1": {"reference": 1.0}}
+    assert (tmp_path / "suite.md").is_file() and (tmp_path / "suite_long.csv").is_file()
+    assert main(["bench", "suite", str(tiny_suite), "--out", str(tmp_path), "--instances", "Nope/*"]) == 1

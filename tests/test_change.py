@@ -179,12 +179,12 @@ def test_auto_gaussian_budget_is_one_per_reference_pixel(instance):
 
 def test_hull_seeds_go_to_the_added_object(first_run, instance):
     """Fed the true masks, the seeds fill the added object's box and stay out of the removed and recoloured ones."""
-    from splatkit.change import _with_hull_seeds
+    from splatkit.change import add_hull_seeds
 
     _, result = first_run
     truth = np.stack([v.gt_mask() for v in instance.inference]).astype(np.float32)
     init = result.g_ref.with_change(0, value=0.5, opacity=0.1)
-    seeded = _with_hull_seeds(init, instance, truth, FAST)
+    seeded = add_hull_seeds(init, instance, truth, FAST)
     seeds = seeded.means[len(init):].numpy()
     np.testing.assert_array_equal(seeded.means[:len(init)].numpy(), init.means.numpy())
     inside = {}
@@ -197,14 +197,14 @@ def test_hull_seeds_go_to_the_added_object(first_run, instance):
 
 
 def test_hull_seeds_skip_with_a_warning_when_the_reference_is_not_in_view(first_run, instance):
-    from splatkit.change import _with_hull_seeds
+    from splatkit.change import add_hull_seeds
 
     _, result = first_run
     away = result.g_ref.with_change(0, value=0.5, opacity=0.1)
     away = replace(away, means=away.means + 1000.0)  # nothing in front of any inference camera
     truth = np.stack([v.gt_mask() for v in instance.inference]).astype(np.float32)
     with pytest.warns(UserWarning, match="no hull seeds"):
-        assert _with_hull_seeds(away, instance, truth, FAST) is away
+        assert add_hull_seeds(away, instance, truth, FAST) is away
 
 
 def test_render_cli_filters_with_the_reference_it_is_given(first_run, instance, tmp_path):

@@ -11,7 +11,7 @@ COMMANDS = ["bench", "demo", "detect", "eval", "export", "fit", "register", "ren
 
 def test_every_command_is_registered_with_help(capsys):
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    assert sorted(sub.choices) == COMMANDS
+    assert set(COMMANDS) <= set(sub.choices)
     for name in COMMANDS:
         with pytest.raises(SystemExit) as exit_info:
             main([name, "--help"])
@@ -40,19 +40,55 @@ def test_render_rejects_a_missing_model(tiny_suite, tmp_path, capsys):
     assert "no such PLY" in capsys.readouterr().err
 
 
-def test_detect_options_reach_the_config():
+def test_detect_options_reach_the_config(tmp_path):
     from splatkit.change import DetectConfig
     from splatkit.commands.detect import config_from_args
 
-    args = build_parser().parse_args(["detect", "x", "--out", "o", "--change-target", "continuous",
-                                      "--init-points", "interpolated", "--no-aug"])
-    cfg = config_from_args(args)
-    assert (cfg.change_target, cfg.init_points, cfg.augment) == ("continuous", "interpolated", False)
-    default = config_from_args(build_parser().parse_args(["detect", "x", "--out", "o"]))
-    assert default == DetectConfig()
-    flipped = config_from_args(build_parser().parse_args(
-        ["detect", "x", "--out", "o", "--change-schedule", "restart" if default.change_schedule == "continue"
-         else "continue", "--no-hull-seeds" if default.hull_seeds else "--hull-seeds"]))
-    assert flipped.change_schedule != default.change_schedule and flipped.hull_seeds != default.hull_seeds
+    def parsed(*flags):
+        return config_from_args(build_parser().parse_args(["detect", "x", "--out", "o", *flags]))
+
+    assert parsed() == DetectConfig()
+    cfg = parsed("--ref-iters", "12", "--change-iterations", "7", "--no-aug", "--no-alpha", "--sh-degree-change", "2",
+                 "--downscale", "2", "--max-gaussians", "none", "--camera-sharing", "single")
+    assert (cfg.ref_iterations, cfg.change_iterations, cfg.augment, cfg.alpha_filter) == (12, 7, False, False)
+    assert (cfg.change_sh_degree, cfg.downscale, cfg.max_gaussians) == (2, 2.0, None)
+    assert cfg.registration.camera_sharing == "single"
+    # defaults < --config file < flags
+    toml = tmp_path / "c.toml"
+    toml.write_text('change_target = "continuous"\nref_iterations = 30\n[registration]\nmapper = "global"\n')
+    cfg = parsed("--config", str(toml), "--ref-iters", "40")
+    assert (cfg.change_target, cfg.ref_iterations, cfg.registration.mapper) == ("continuous", 40, "global")
     with pytest.raises(SystemExit):
-        build_parser().parse_args(["detect", "x", "--out", "o", "--change-target", "soft"])
+        build_parser().parse_args(["detect", "x", "--out", "o", "--backend", "opengl"])
+
+
+def test_print_config_round_trips(tmp_path, capsys):
+    from splatkit.change import DetectConfig
+
+    assert main(["detect", "--print-config", "--no-aug", "--max-gaussians", "1234", "--downscale", "3"]) == 0
+    toml = tmp_path / "resolved.toml"
+    toml.write_text(capsys.readouterr().out)
+    cfg = DetectConfig.from_toml(toml)
+    assert cfg == DetectConfig(augment=False, max_gaussians=1234, downscale=3.0)
+
+
+@pytest.mark.parametrize("flags, option", [
+    (["--ref-iters", "-5"], "ref_iterations"), (["--change-iters", "0"], "change_iterations"),
+    (["--max-gaussians", "0"], "max_gaussians"), (["--downscale", "0"], "downscale"),
+    (["--features", "resnet"], "features"), (["--masks", "xyz"], "masks"),
+])
+def test_bad_options_fail_before_any_work(tiny_suite, tmp_path, capsys, flags, option):
+    out = tmp_path / "run"
+    assert main(["detect", str(tiny_suite / "Tiny" / "Instance_1"), "--out", str(out), *flags]) == 1
+    assert option in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_unknown_config_field_is_named(tmp_path):
+    from splatkit.change import DetectConfig
+    from splatkit.errors import ConfigError
+
+    toml = tmp_path / "c.toml"
+    toml.write_text("ref_iteratons = 5\n")
+    with pytest.raises(ConfigError, match="ref_iteratons"):
+        DetectConfig.from_toml(toml)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from splatkit import change_instances as ci
 from splatkit import export as ex
 from splatkit.cli import main
 from splatkit.gaussians import SH_C0, Gaussians, logit, rgb_to_sh
@@ -50,8 +51,8 @@ def _assert_no_temp_files(folder) -> None:
 # --------------------------------------------------------------------------- values
 def test_change_values_decode_dc_and_clamp():
     g = _gaussians(np.zeros((4, 3)), np.array([0.0, 0.25, 1.0, -0.5]))
-    np.testing.assert_allclose(ex.change_values(g), [0.0, 0.25, 1.0, 0.0], atol=1e-6)
-    assert ex.change_values(g).dtype == np.float32 and ex.change_values(g).min() >= 0
+    np.testing.assert_allclose(ci.change_values(g), [0.0, 0.25, 1.0, 0.0], atol=1e-6)
+    assert ci.change_values(g).dtype == np.float32 and ci.change_values(g).min() >= 0
 
 
 def test_model_without_change_channels_is_a_clear_error(tmp_path):
@@ -60,7 +61,7 @@ def test_model_without_change_channels_is_a_clear_error(tmp_path):
     assert not Gaussians.load_ply(tmp_path / "plain.ply").has_change
     for call in (lambda: ex.export_heatmap_splat(g, tmp_path / "h.ply"),
                  lambda: ex.export_pointcloud(g, tmp_path / "p.ply"),
-                 lambda: ex.change_instances(g)):
+                 lambda: ci.change_instances(g)):
         with pytest.raises(ValueError, match="no change channels"):
             call()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.ply"]
@@ -82,10 +83,10 @@ def test_heatmap_splat_colours_are_the_colour_map_of_the_change(tmp_path):
     h = Gaussians.load_ply(path)
     import matplotlib
 
-    expected = matplotlib.colormaps["viridis"](ex.change_values(g).astype(np.float64))[:, :3]
+    expected = matplotlib.colormaps["viridis"](ci.change_values(g).astype(np.float64))[:, :3]
     np.testing.assert_allclose((SH_C0 * h.sh_dc + 0.5).numpy(), expected, atol=2e-6)
     assert h.sh_rest.shape == g.sh_rest.shape and not h.sh_rest.any()
-    changed = torch.from_numpy(ex.change_values(g) >= 0.5)
+    changed = torch.from_numpy(ci.change_values(g) >= 0.5)
     assert 0 < changed.sum() < len(g)
     assert torch.equal(h.opacity_logits[changed], g.change_opacity_logits[changed])
     torch.testing.assert_close(h.opacities[~changed], 0.25 * g.opacities[~changed], atol=1e-6, rtol=1e-5)
@@ -107,7 +108,7 @@ def test_pointcloud_round_trip_through_open3d(tmp_path):
     assert b"binary_little_endian" in path.read_bytes()[:200]
     pcd = o3d.io.read_point_cloud(str(path))
     np.testing.assert_array_equal(np.asarray(pcd.points), g.means.numpy().astype(np.float64))
-    expected = ex.colormap_rgb(ex.change_values(g), "inferno")
+    expected = ex.colormap_rgb(ci.change_values(g), "inferno")
     np.testing.assert_allclose(np.asarray(pcd.colors), expected, atol=0.5 / 255 + 1e-6)
 
     only = o3d.io.read_point_cloud(str(ex.export_pointcloud(g, tmp_path / "changed.ply", threshold=0.5)))
@@ -129,64 +130,64 @@ def test_pointcloud_with_nothing_to_write_is_a_clear_error(tmp_path):
 # --------------------------------------------------------------------------- instances
 def test_known_changed_cluster_yields_one_matching_instance():
     g = _scene()
-    instances = ex.change_instances(g)
+    instances = ci.change_instances(g)
     assert len(instances) == 1
     inst = instances[0]
     assert inst.n_gaussians == 200 and inst.mean_change == pytest.approx(1.0, abs=1e-5)
     np.testing.assert_allclose(inst.centroid, BOX_CENTER, atol=0.03)
     assert np.allclose(inst.obb_rotation.T @ inst.obb_rotation, np.eye(3), atol=1e-6)
     assert inst.volume == pytest.approx(np.prod(inst.obb_extent))
-    assert ex.box_iou({"center": inst.obb_center, "extent": inst.obb_extent, "rotation": inst.obb_rotation},
+    assert ci.box_iou({"center": inst.obb_center, "extent": inst.obb_extent, "rotation": inst.obb_rotation},
                       _true_box()) >= 0.5
-    scores = ex.match_instances(instances, [_true_box()])
+    scores = ci.match_instances(instances, [_true_box()])
     assert scores["precision"] == scores["recall"] == scores["f1"] == 1.0
     assert scores["matches"][0]["instance"] == 0 and scores["matches"][0]["true"] == 0
 
 
 def test_two_clusters_are_separated_and_scored():
     far = (np.array([-1.2, -1.0, 0.5]), np.array([0.3, 0.3, 0.3]))
-    instances = ex.change_instances(_scene(clusters=((BOX_CENTER, BOX_EXTENT), far), per_cluster=150))
+    instances = ci.change_instances(_scene(clusters=((BOX_CENTER, BOX_EXTENT), far), per_cluster=150))
     assert [i.n_gaussians for i in instances] == [150, 150]
-    scores = ex.match_instances(instances, [_true_box(), _true_box(center=[1.5, 1.5, -1.5])])
+    scores = ci.match_instances(instances, [_true_box(), _true_box(center=[1.5, 1.5, -1.5])])
     assert scores["precision"] == 0.5 and scores["recall"] == 0.5
-    assert ex.match_instances(instances, [_true_box()])["precision"] == 0.5
-    assert ex.match_instances(instances, [_true_box(*far), _true_box()])["recall"] == 1.0
+    assert ci.match_instances(instances, [_true_box()])["precision"] == 0.5
+    assert ci.match_instances(instances, [_true_box(*far), _true_box()])["recall"] == 1.0
 
 
 def test_changeless_and_empty_models_give_no_instances(tmp_path):
     import open3d as o3d
 
     quiet = _gaussians(np.random.default_rng(0).uniform(size=(500, 3)), np.zeros(500))
-    assert ex.change_instances(quiet) == []
-    assert ex.change_instances(Gaussians.empty(0).with_change()) == []
-    assert ex.change_instances(_scene(per_cluster=5)) == []  # fewer changed Gaussians than min_points
+    assert ci.change_instances(quiet) == []
+    assert ci.change_instances(Gaussians.empty(0).with_change()) == []
+    assert ci.change_instances(_scene(per_cluster=5)) == []  # fewer changed Gaussians than min_points
     ex.export_instances([], tmp_path / "i.json", tmp_path / "i_boxes.ply")
     assert json.loads((tmp_path / "i.json").read_text())["instances"] == []
     assert len(o3d.io.read_line_set(str(tmp_path / "i_boxes.ply")).lines) == 0
-    scores = ex.match_instances([], [_true_box()])
+    scores = ci.match_instances([], [_true_box()])
     assert (scores["precision"], scores["recall"], scores["f1"]) == (1.0, 0.0, 0.0)
 
 
 def test_flat_change_gets_a_box_with_volume():
     """A decal-like change (Gaussians on a plane) has a volume: boxes are padded by the Gaussians' size."""
     g = _scene(clusters=((BOX_CENTER, np.array([0.4, 0.3, 0.0])),))
-    (inst,) = ex.change_instances(g)
+    (inst,) = ci.change_instances(g)
     assert inst.volume > 0 and inst.obb_extent.min() == pytest.approx(0.02, rel=1e-3)  # 2 x sigma of 0.01
-    assert ex.match_instances([inst], [_true_box(extent=[0.4, 0.3, 0.02])])["recall"] == 1.0
+    assert ci.match_instances([inst], [_true_box(extent=[0.4, 0.3, 0.02])])["recall"] == 1.0
 
 
 def test_low_change_opacity_gaussians_are_not_changed():
     g = _scene()
     g.change_opacity_logits[:] = logit(0.05)
-    assert ex.change_instances(g) == []
-    assert len(ex.change_instances(g, min_change_opacity=0.01)) == 1
+    assert ci.change_instances(g) == []
+    assert len(ci.change_instances(g, min_change_opacity=0.01)) == 1
 
 
 def test_export_instances_json_and_line_set(tmp_path):
     import open3d as o3d
 
     far = (np.array([-1.2, -1.0, 0.5]), np.array([0.3, 0.3, 0.3]))
-    instances = ex.change_instances(_scene(clusters=((BOX_CENTER, BOX_EXTENT), far), per_cluster=150))
+    instances = ci.change_instances(_scene(clusters=((BOX_CENTER, BOX_EXTENT), far), per_cluster=150))
     ex.export_instances(instances, tmp_path / "inst.json", tmp_path / "inst_boxes.ply",
                         meta={"threshold": 0.5})
     doc = json.loads((tmp_path / "inst.json").read_text())
@@ -211,7 +212,7 @@ def test_oriented_box_encloses_degenerate_sets(n, shape):
         points[:, 2] = 0.3
     if shape == "line":
         points[:, 1] = 0.7
-    center, rot, extent = ex.oriented_box(points, pad=0.01)
+    center, rot, extent = ci.oriented_box(points, pad=0.01)
     assert np.all(np.isfinite(extent)) and np.all(extent >= 0.02 - 1e-9)
     np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-6)
     local = (points - center) @ rot
@@ -220,15 +221,15 @@ def test_oriented_box_encloses_degenerate_sets(n, shape):
 
 def test_box_iou():
     a = _true_box([0, 0, 0], [1, 1, 1])
-    assert ex.box_iou(a, a) == pytest.approx(1.0)
-    assert ex.box_iou(a, _true_box([0.5, 0, 0], [1, 1, 1])) == pytest.approx(1 / 3)
-    assert ex.box_iou(a, _true_box([2, 0, 0], [1, 1, 1])) == 0.0
-    assert ex.box_iou(a, _true_box([0, 0, 0], [1, 1, 0])) == 0.0
+    assert ci.box_iou(a, a) == pytest.approx(1.0)
+    assert ci.box_iou(a, _true_box([0.5, 0, 0], [1, 1, 1])) == pytest.approx(1 / 3)
+    assert ci.box_iou(a, _true_box([2, 0, 0], [1, 1, 1])) == 0.0
+    assert ci.box_iou(a, _true_box([0, 0, 0], [1, 1, 0])) == 0.0
     c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
     rotated = {**a, "rotation": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}
     # square vs the same square turned 45°: overlap is the regular octagon, 2(√2 - 1) of the area
     octagon = 2 * (np.sqrt(2) - 1)
-    assert ex.box_iou(a, rotated, samples=64) == pytest.approx(octagon / (2 - octagon), abs=0.01)
+    assert ci.box_iou(a, rotated, samples=64) == pytest.approx(octagon / (2 - octagon), abs=0.01)
 
 
 # --------------------------------------------------------------------------- true boxes
@@ -240,19 +241,19 @@ def test_true_change_boxes_from_scene_json(tmp_path):
         {"type": "recolor", "object": "ball", "box_pre": b2, "box_post": b2},
     ]}
     (tmp_path / "scene.json").write_text(json.dumps(scene))
-    boxes = ex.true_change_boxes(tmp_path)
+    boxes = ci.true_change_boxes(tmp_path)
     assert [(b["type"], b["state"]) for b in boxes] == [("add", "post"), ("move", "pre"), ("move", "post"),
                                                         ("recolor", "both")]
     np.testing.assert_allclose(boxes[0]["center"], [0.5, 1, 1.5])
     np.testing.assert_allclose(boxes[0]["extent"], [1, 2, 3])
     with pytest.raises(FileNotFoundError, match="no scene.json"):
-        ex.true_change_boxes(tmp_path / "missing")
+        ci.true_change_boxes(tmp_path / "missing")
 
 
 def test_true_change_boxes_reads_the_synthetic_suite(tiny_suite):
     path = tiny_suite / "Tiny" / "Instance_1" / "scene.json"
     changes = json.loads(path.read_text())["changes"]
-    boxes = ex.true_change_boxes(path)
+    boxes = ci.true_change_boxes(path)
     assert len(changes) <= len(boxes) <= 2 * len(changes)
     assert all(np.all(b["extent"] > 0) for b in boxes)
 

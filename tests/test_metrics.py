@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from splatkit.cli import main
-from splatkit.metrics import (
+from splatkit.eval import (
     change_f1,
     change_iou,
     confusion,

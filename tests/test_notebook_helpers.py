@@ -54,7 +54,7 @@ def test_relative_folders_are_taken_from_the_repository_root(fake_repo, tmp_path
 
 
 def test_seeded_cache_shares_files_but_a_rewritten_stage_leaves_the_source_alone(tmp_path):
-    from splatkit.change import _save_array
+    from splatkit.change.cache import save_array
 
     src, dst = tmp_path / "bench" / "Scene" / "Instance_1", tmp_path / "nb" / "Scene" / "Instance_1"
     (src / "cache").mkdir(parents=True)
@@ -65,7 +65,7 @@ def test_seeded_cache_shares_files_but_a_rewritten_stage_leaves_the_source_alone
     assert nb.seed_cache(src, dst) and nb.seed_cache(src, dst)  # the second call keeps the seeded cache
     assert sorted(p.name for p in (dst / "cache").iterdir()) == ["candidates.json", "rendered_inference.npy"]
     assert (dst / "cache" / "candidates.json").read_text() == '{"key": "k"}'
-    _save_array(dst / "cache" / "rendered_inference.npy", np.ones(3))
+    save_array(dst / "cache" / "rendered_inference.npy", np.ones(3))
     assert np.array_equal(np.load(dst / "cache" / "rendered_inference.npy"), np.ones(3))
     assert np.array_equal(np.load(src / "cache" / "rendered_inference.npy"), np.zeros(3))
     assert not list((dst.parent).glob(".cache.seeding"))
@@ -89,7 +89,8 @@ def test_pointcloud_figure_reads_the_exported_files(tmp_path):
     matplotlib.use("agg")
     import open3d as o3d
 
-    from splatkit.export import ChangeInstance, export_instances
+    from splatkit.change_instances import ChangeInstance
+    from splatkit.export import export_instances
 
     rng = np.random.default_rng(0)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.normal(size=(500, 3))))

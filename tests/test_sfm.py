@@ -97,16 +97,75 @@ def test_all_images_register_and_poses_match_truth(raw_capture, registered):
     assert centre < 0.02, f"median centre error {100 * centre:.2f}% of the extent"
 
 
-# The global mapper is not asserted on here: on this 22-image capture its model changed from run to run
-# (sometimes wrong by degrees), which is why it is not the default (README, benchmarks/results/sfm_mappers.md).
-@pytest.mark.parametrize("mapper", ["incremental"])
-def test_each_mapper_alone_matches_truth(raw_capture, tmp_path, mapper):
+# Pose accuracy is asserted for the incremental mapper only: on this 22-image capture the global mapper's
+# model changes from run to run (sometimes wrong by degrees), which is why it is not the default
+# (docs/DESIGN.md, "What the diagnostics taught"). Every mapper must still run end to end.
+@pytest.mark.parametrize("mapper", ["incremental", "global", "auto"])
+def test_each_mapper_runs_end_to_end(raw_capture, tmp_path, mapper):
     inst, ref, inf = raw_capture
     register(ref, inf, tmp_path / "out", mapper=mapper, progress=False, num_threads=2)
     mapping = json.loads((tmp_path / "out" / "registration.json").read_text())["reference_mapping"]
-    assert mapping["chosen"] == mapper and set(mapping) == {mapper, "chosen"}
-    rot, centre = _pose_errors(inst, tmp_path / "out")
-    assert rot < 1.0 and centre < 0.02, f"{mapper}: {rot:.2f} deg, {100 * centre:.2f}% of the extent"
+    tried = {"incremental", "global"} if mapper == "auto" else {mapper}
+    assert tried | {"chosen"} <= set(mapping) and mapping["chosen"] in tried
+    if mapper == "auto":
+        assert mapping["disagreement_deg"] >= 0
+    with pytest.warns(UserWarning, match="no gt mask"):
+        registered = load_instance(tmp_path / "out", skip_unposed=True)
+    assert len(registered.reference) >= 8 and len(registered.inference) >= 1 and len(registered.points) > 100
+    if mapper == "incremental":
+        rot, centre = _pose_errors(inst, tmp_path / "out")
+        assert rot < 1.0 and centre < 0.02, f"{mapper}: {rot:.2f} deg, {100 * centre:.2f}% of the extent"
+
+
+@pytest.fixture(scope="module")
+def same_camera_folders(tmp_path_factory):
+    """Plain photo folders of one camera (one size, no EXIF, no poses): ``(ref_dir, inf_dir)``."""
+    from splatkit.synth import generate_suite
+
+    root = generate_suite("tiny", tmp_path_factory.mktemp("raw_suite"), seed=0, size=SIZE, progress=False)
+    inst = next(root.glob("*/Instance_1"))
+    raw = tmp_path_factory.mktemp("raw_photos")
+    for sub in ("before", "after"):
+        (raw / sub).mkdir()
+    for i, p in enumerate(sorted((inst / "images").iterdir())):
+        # Plain names: nothing in them says which capture a photo belongs to.
+        dest = raw / ("after" if "test" in p.name else "before") / f"IMG_{i:04d}{p.suffix}"
+        shutil.copy(p, dest)
+    return raw / "before", raw / "after"
+
+
+@pytest.mark.filterwarnings("ignore:.*no gt mask")
+def test_detect_on_raw_photo_folders_at_the_default_registration(same_camera_folders, tmp_path):
+    import splatkit
+    from splatkit.change import DetectConfig
+
+    ref, inf = same_camera_folders
+    config = DetectConfig(ref_iterations=60, change_iterations=30, aug_iterations=20,
+                          registration=splatkit.RegistrationConfig(threads=2))
+    result = splatkit.detect(ref, inf, out=tmp_path / "run", config=config, progress=False)
+    n_inf = len(list(inf.iterdir()))
+    assert result.instance.root == tmp_path / "run" / "instance"
+    assert len({v.camera.size for v in result.instance.inference}) == 1  # one camera: one undistorted size
+    assert result.maps.binary.shape[0] == len(result.instance.inference) == n_inf
+    assert set(np.unique(result.maps.binary)) <= {0.0, 1.0}
+    assert result.metrics is None  # raw photos come without ground truth
+    assert len(list((tmp_path / "run" / "masks" / "binary").glob("*.png"))) == n_inf
+    assert (tmp_path / "run" / "change_3dgs.ply").is_file()
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["config"]["registration"]["camera_sharing"] \
+        == "auto"
+
+
+def test_detect_rejects_mixed_sizes_before_training(raw_capture, tmp_path):
+    """One inference photo from another camera (another size) is named before any training starts."""
+    import splatkit
+    from splatkit.change import DetectConfig
+    from splatkit.errors import InputError
+
+    _, ref, inf = raw_capture
+    with pytest.raises(InputError, match="inference images have 2 sizes"):
+        splatkit.detect(ref, inf, out=tmp_path / "run", progress=False,
+                        config=DetectConfig(registration=splatkit.RegistrationConfig(threads=2)))
+    assert not (tmp_path / "run" / "cache" / "reference.ply").exists()
 
 
 def test_model_rank_prefers_more_images_then_the_global_model():
@@ -237,8 +296,8 @@ def test_mixed_sizes_need_one_camera_per_image(tmp_path):
     _noise_images(tmp_path / "ref", 2, seed=0)
     _noise_images(tmp_path / "inf", 1, seed=1)
     Image.new("RGB", (100, 80)).save(tmp_path / "ref" / "small.png")
-    with pytest.raises(ValueError, match="drop --single-camera"):
-        register(tmp_path / "ref", tmp_path / "inf", tmp_path / "out", progress=False, single_camera=True)
+    with pytest.raises(ValueError, match="camera_sharing='auto'"):
+        register(tmp_path / "ref", tmp_path / "inf", tmp_path / "out", progress=False, camera_sharing="single")
 
 
 def test_missing_folder_and_existing_output_via_cli(tmp_path, capsys):

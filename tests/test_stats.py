@@ -29,10 +29,10 @@ def test_stats_of_tiny_suite(tiny_suite, tmp_path, capsys):
 
     assert cli_main(["stats", str(tiny_suite), "--out", str(tmp_path)]) == 0
     for name in (
-        "dataset_stats_area.png",
-        "dataset_stats_types.png",
-        "dataset_stats_images.csv",
-        "dataset_stats.md",
+        "07_dataset_stats_area.png",
+        "07_dataset_stats_types.png",
+        "07_dataset_stats_images.csv",
+        "07_dataset_stats.md",
     ):
         assert (tmp_path / name).stat().st_size > 100
     assert "| Add | 1 | 0 |" in capsys.readouterr().out

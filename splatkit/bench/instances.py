@@ -2,10 +2,10 @@
 
 For every ``RUNS_ROOT/<Scene>/<Instance>`` folder holding a ``change_3dgs.ply`` (what ``splatkit
 detect`` or ``splatkit bench suite`` writes), the changed Gaussians are clustered into change
-instances with :func:`splatkit.export.change_instances` (Open3D DBSCAN, oriented boxes) and the
+instances with :func:`splatkit.change_instances.change_instances` (Open3D DBSCAN, oriented boxes) and the
 boxes are matched one to one against the true changed-object boxes of the synthetic instance
-(:func:`splatkit.export.true_change_boxes` of ``SUITE/<Scene>/<Instance>/scene.json``) at a 3D IoU
-threshold (:func:`splatkit.export.match_instances`).
+(:func:`splatkit.change_instances.true_change_boxes` of ``SUITE/<Scene>/<Instance>/scene.json``) at a 3D IoU
+threshold (:func:`splatkit.change_instances.match_instances`).
 
 Per run: predicted and true box counts, matches, precision, recall and the mean IoU of the
 matches; also the recall over the *visible* true changes only (a change counts as visible when it
@@ -43,7 +43,7 @@ FIGURE_SCALE = 2
 # --------------------------------------------------------------------------- arguments
 def add_arguments(p) -> None:
     """Register the command-line options of ``splatkit bench instances`` on parser ``p``."""
-    from splatkit.export import EPS_SPACING_FACTOR
+    from splatkit.change_instances import EPS_SPACING_FACTOR
 
     p.add_argument("runs_root", metavar="RUNS_ROOT", help="runs: RUNS_ROOT/<Scene>/<Instance>/change_3dgs.ply")
     p.add_argument("--suite", required=True,
@@ -145,7 +145,7 @@ def scene_json_path(suite, name: str) -> Path:
 def truth_boxes(scene_json) -> list[dict]:
     """True change boxes of a synthetic instance, each with the visibility of its change.
 
-    Every change of ``scene.json`` goes through :func:`splatkit.export.true_change_boxes` on its own,
+    Every change of ``scene.json`` goes through :func:`splatkit.change_instances.true_change_boxes` on its own,
     so each box keeps the ``view_fraction`` of the change it came from (object names are not unique).
 
     Parameters
@@ -159,7 +159,7 @@ def truth_boxes(scene_json) -> list[dict]:
         The boxes of ``true_change_boxes`` (same order) plus ``max_view_fraction``: the largest
         fraction of an inference view the change covers (``inf`` when the file does not say).
     """
-    from splatkit.export import true_change_boxes
+    from splatkit.change_instances import true_change_boxes
 
     doc = json.loads(Path(scene_json).read_text())
     if "changes" not in doc:
@@ -179,13 +179,13 @@ def cluster_run(g, *, threshold: float, min_change_opacity: float, eps_factor: f
     Returns
     -------
     instances : list of ChangeInstance
-        :func:`splatkit.export.change_instances` of ``g``.
+        :func:`splatkit.change_instances.change_instances` of ``g``.
     eps : float or None
         The radius used (None when too few Gaussians are changed to cluster).
     n_changed : int
         Number of changed Gaussians.
     """
-    from splatkit.export import EPS_SPACING_FACTOR, change_instances, changed_mask, default_eps
+    from splatkit.change_instances import EPS_SPACING_FACTOR, change_instances, changed_mask, default_eps
 
     changed = changed_mask(g, threshold, min_change_opacity)
     if changed.sum() < max(min_points, 2):
@@ -197,7 +197,7 @@ def cluster_run(g, *, threshold: float, min_change_opacity: float, eps_factor: f
 
 
 def _ratio(num: float, den: float) -> float:
-    """``num / den``; 0/0 is 1 (as in :func:`splatkit.export.match_instances`)."""
+    """``num / den``; 0/0 is 1 (as in :func:`splatkit.change_instances.match_instances`)."""
     return num / den if den else 1.0
 
 
@@ -226,7 +226,7 @@ def score_instances(instances, boxes: list[dict], *, iou: float = 0.25, visible_
         and ``truth`` (per true box: ``type``, ``object``, ``state``, ``visible``, ``iou`` of its
         match or None).
     """
-    from splatkit.export import match_instances
+    from splatkit.change_instances import match_instances
 
     scores = match_instances(instances, boxes, iou_threshold=iou)
     by_true = {m["true"]: m["iou"] for m in scores["matches"]}
@@ -412,7 +412,7 @@ def markdown(result: dict) -> str:
     """The result as Markdown: the command first, then the totals, per-type recall and per-run tables."""
     import pandas as pd
 
-    from splatkit.metrics import to_markdown
+    from splatkit.eval import to_markdown
 
     p = result["params"]
     lines = [f"Command: `{result['command']}`", "", "# 3D change-instance localisation", "",
@@ -438,8 +438,8 @@ def _output_stem(out) -> Path:
 
 def run(args) -> int:
     """Score every selected run, write ``OUT.json`` / ``OUT.md`` (and the figure); returns 0."""
+    from splatkit.eval import json_value
     from splatkit.io import write_json_atomic, write_text_atomic
-    from splatkit.metrics import json_value
 
     runs = find_runs(args.runs_root, args.instances, args.exclude)
     rows = []

@@ -202,8 +202,8 @@ def bench_sfm(
         ``"Scene/Instance_k"`` names to run (default: all).
     progress : bool
         Print one line per instance (and the registration stages).
-    detect : argparse.Namespace, optional
-        The detect options (:func:`splatkit.commands.detect.add_detect_options`): run the change
+    detect : DetectConfig, optional
+        The detect configuration: run the change
         pipeline on both instances of every registered one (:func:`detect_pair`).
     true_runs : Path, optional
         Root of the true-pose runs, ``true_runs/<Scene>/<Instance>`` (default ``out/true_runs``).
@@ -268,9 +268,11 @@ def command_line() -> str:
     return shlex.join(["splatkit", *sys.argv[1:]])
 
 
-def add_arguments(parser) -> None:
-    from splatkit.commands.detect import add_detect_options
+#: ``splatkit bench`` adds the DetectConfig flags and passes the parsed configuration as ``args.detect_config``.
+DETECT_OPTIONS = True
 
+
+def add_arguments(parser) -> None:
     parser.add_argument("--suite", default="datasets/synth-paslcd", help="suite root (default: %(default)s)")
     parser.add_argument("--out", default="runs/sfm",
                         help="output root: registered instances and runs go here, the tables to OUT/sfm*.md/json "
@@ -281,7 +283,8 @@ def add_arguments(parser) -> None:
                         help="reference reconstruction (see splatkit register --help; default: %(default)s)")
     parser.add_argument("--camera-model", default="SIMPLE_RADIAL",
                         help="COLMAP camera model estimated before undistortion (default: %(default)s)")
-    parser.add_argument("--single-camera", action="store_true", help="one camera per set instead of one per image")
+    parser.add_argument("--camera-sharing", choices=["auto", "single", "per_image"], default="auto",
+                        help="which photos share one camera model (see splatkit register --help)")
     parser.add_argument("--max-features", type=int, default=8192, help="SIFT features per image (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=-1)
     parser.add_argument("--reuse-registrations", action="store_true",
@@ -296,7 +299,6 @@ def add_arguments(parser) -> None:
                              "`splatkit bench suite` output folder made with the same detect options makes them "
                              "free (stage cache; its keys do not cover code changes, so only reuse runs made with "
                              "the current code)")
-    add_detect_options(parser)
 
 
 def run(args) -> int:
@@ -309,16 +311,16 @@ def run(args) -> int:
         matcher=args.matcher,
         mapper=args.mapper,
         camera_model=args.camera_model,
-        single_camera=args.single_camera,
+        camera_sharing=args.camera_sharing,
         max_features=args.max_features,
         num_threads=args.threads,
         progress=True,
-        detect=args if args.detect else None,
+        detect=args.detect_config if args.detect else None,
         true_runs=args.true_runs,
         reuse=args.reuse_registrations,
     )
     print(f"wrote {Path(args.out) / 'sfm.json'} ({len(rows)} instances; columns: reference/inference)")
     if args.detect:
-        print("\n" + write_detect_report(rows, args.out, args, command_line()))
+        print("\n" + write_detect_report(rows, args.out, args.detect_config, command_line()))
         print(f"tables: {Path(args.out) / 'sfm_detect.md'}, {Path(args.out) / 'sfm_detect.json'}")
     return 0 if not failures(rows) else 1

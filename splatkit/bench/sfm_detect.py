@@ -1,6 +1,6 @@
 """``splatkit bench sfm --detect``: the change pipeline on SfM poses vs true poses, scored on the same views.
 
-The change pipeline (:func:`splatkit.commands.detect.run_detect`, the code path of ``splatkit detect`` and
+The change pipeline (:func:`splatkit.detect`, the code path of ``splatkit detect`` and
 ``splatkit bench suite``) runs on the SfM instance and on the true-pose instance with identical settings.
 Both runs are scored on the same inference views, the ones SfM registered, and ``OUT/sfm_detect.{md,json}``
 put each method's mIoU / F1 side by side with the relative difference of the SfM run. The registration
@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pandas as pd
 
+from splatkit.change import DetectConfig
 from splatkit.datasets.paslcd import Instance
-from splatkit.metrics import json_value, to_markdown
+from splatkit.eval import json_value, to_markdown
 
 #: The two runs of an instance: true poses, SfM poses.
 SIDES = ("true", "sfm")
@@ -29,12 +30,12 @@ TABLE_METHODS = ("Feature Diff", "Per-view F&S")
 TARGET_PCT = 10.0
 
 
-def load_for_detect(instance_dir, args) -> Instance:
-    """The instance as :func:`~splatkit.commands.detect.run_detect` loads it (same downscale)."""
-    from splatkit.commands.detect import resolve_downscale
+def load_for_detect(instance_dir, config: DetectConfig) -> Instance:
+    """The instance as :func:`splatkit.detect` loads it (same downscale)."""
+    from splatkit.api import resolve_downscale
     from splatkit.datasets.paslcd import load_instance
 
-    return load_instance(instance_dir, downscale=resolve_downscale(args.downscale, Path(instance_dir)))
+    return load_instance(instance_dir, downscale=resolve_downscale(config, Path(instance_dir)))
 
 
 def _image_size(path) -> tuple[int, int]:
@@ -87,23 +88,22 @@ def restrict_ground_truth(instance: Instance, stems) -> Instance:
     return replace(instance, inference=views)
 
 
-def score_run(instance: Instance, run_dir, args, stems) -> dict[str, dict]:
+def score_run(instance: Instance, run_dir, config: DetectConfig, stems) -> dict[str, dict]:
     """Scores per method of a finished detect run, on the inference views ``stems`` only.
 
     The pipeline is re-entered on ``run_dir``: every stage is a cache hit of the run
-    :func:`~splatkit.commands.detect.run_detect` just made, so this only reloads its models and
+    :func:`splatkit.detect` just made, so this only reloads its models and
     renders the masks again.
 
     Returns
     -------
     dict
-        Method -> :func:`splatkit.metrics.summarize` dict (``n_images``, ``miou``, ``mf1``, ...).
+        Method -> :func:`splatkit.eval.summarize` dict (``n_images``, ``miou``, ``mf1``, ...).
     """
     from splatkit.change import Pipeline
-    from splatkit.commands.detect import config_from_args
     from splatkit.report import evaluate_run
 
-    config = config_from_args(args)
+    config = config.resolved(instance)
     result = Pipeline(instance, run_dir, config, progress=False).run()
     table = evaluate_run(result, restrict_ground_truth(instance, stems), config)
     return {r.pop("method"): r for r in table.to_dict(orient="records")}
@@ -114,33 +114,36 @@ BEFORE_RECORDED = {"change_target": "continuous", "change_schedule": "restart", 
                    "init_points": "sparse"}
 
 
-def check_reusable(run_dir, args, instance_dir) -> None:
-    """Raise ``ValueError`` when ``run_dir`` holds a run whose recorded settings differ from ``args``.
+def check_reusable(run_dir, config: DetectConfig, instance_dir) -> None:
+    """Raise ``ValueError`` when ``run_dir`` holds a run whose recorded settings differ from ``config``.
 
     Its stages would be recomputed and its outputs overwritten (a ``bench suite`` folder given as
     ``--true-runs`` with other options). A run records its settings with the ``"auto"`` ones decided
-    for its instance, so ``args`` are decided for ``instance_dir`` the same way before they are
+    for its instance, so ``config`` is decided for ``instance_dir`` the same way before they are
     compared. A setting older runs did not record is compared with the value they had
     (:data:`BEFORE_RECORDED`); settings recorded by older runs only are not compared.
     """
-    from splatkit.commands.detect import config_from_args
-
     path = Path(run_dir) / "metrics.json"
     if not path.is_file():
         return
     done = {**BEFORE_RECORDED, **json.loads(path.read_text()).get("config", {})}
-    config = config_from_args(args).resolved(load_for_detect(instance_dir, args))
-    now = json.loads(json.dumps(vars(config), default=str))
+    loaded = load_for_detect(instance_dir, config)
+    config = config.resolved(loaded)
+    if config.downscale == "auto":
+        from splatkit.api import resolve_downscale
+
+        config = replace(config, downscale=resolve_downscale(config, Path(instance_dir)))
+    now = json.loads(json.dumps(config.to_dict(), default=str))
     diff = [f"{k} {done[k]!r} there, {now[k]!r} now" for k in sorted(done.keys() & now.keys()) if done[k] != now[k]]
     if diff:
         raise ValueError(f"{run_dir} holds a run made with other settings ({'; '.join(diff)}): pass the same detect "
                          "options or another --true-runs, or it would be recomputed and overwritten")
 
 
-def detect_pair(row: dict, args, true_run, sfm_run) -> dict:
+def detect_pair(row: dict, config: DetectConfig, true_run, sfm_run) -> dict:
     """Run detect on the true-pose and the SfM instance of a row; score both on the same views.
 
-    Both runs use the same options (``args``) through :func:`~splatkit.commands.detect.run_detect`
+    Both runs use the same configuration (``config``) through :func:`splatkit.detect`
     (each run folder gets the full outputs of ``splatkit detect``, scored on all of its views) and
     are then scored on the inference views SfM registered (:func:`common_views`).
 
@@ -148,8 +151,8 @@ def detect_pair(row: dict, args, true_run, sfm_run) -> dict:
     ----------
     row : dict
         A :func:`register_row` (``truth_dir``, ``instance_dir``).
-    args : argparse.Namespace
-        The detect options.
+    config : DetectConfig
+        The detect configuration.
     true_run, sfm_run : Path
         Run folders.
 
@@ -159,18 +162,18 @@ def detect_pair(row: dict, args, true_run, sfm_run) -> dict:
         ``true_run``, ``sfm_run``, ``views`` (stems scored) and ``true`` / ``sfm`` (method ->
         scores, :func:`score_run`); or ``error`` when a run failed.
     """
-    from splatkit.commands.detect import run_detect
+    import splatkit
 
     dirs = {"true": Path(row["truth_dir"]), "sfm": Path(row["instance_dir"])}
     runs = {"true": Path(true_run), "sfm": Path(sfm_run)}
     out: dict = {f"{side}_run": str(runs[side]) for side in SIDES}
     try:
-        loaded = {side: load_for_detect(dirs[side], args) for side in SIDES}
+        loaded = {side: load_for_detect(dirs[side], config) for side in SIDES}
         check_masks_align(loaded["sfm"], loaded["true"])
         views = common_views(loaded["true"], loaded["sfm"])
         for side in SIDES:
-            run_detect(dirs[side], runs[side], args)
-        out.update(views=views, **{side: score_run(loaded[side], runs[side], args, views) for side in SIDES})
+            splatkit.detect(dirs[side], out=runs[side], config=config, progress=False)
+        out.update(views=views, **{side: score_run(loaded[side], runs[side], config, views) for side in SIDES})
     except ValueError as err:  # one failing instance must not hide the others' numbers
         out["error"] = str(err)
     return out
@@ -343,18 +346,17 @@ def _json_safe(obj):
     return json_value(obj)
 
 
-def write_detect_report(rows: list[dict], out, args, command: str) -> str:
+def write_detect_report(rows: list[dict], out, config: DetectConfig, command: str) -> str:
     """Write ``out/sfm_detect.md`` and ``out/sfm_detect.json``; returns the Markdown."""
-    from splatkit.commands.detect import config_from_args
     from splatkit.io import write_text_atomic
 
     long = comparison_table(rows)
-    init_points = config_from_args(args).init_points
+    init_points = config.init_points
     md = detect_markdown(rows, long, command, init_points)
     doc = {
         "command": command,
         "caption": caption(rows, long, init_points),
-        "settings": {**vars(config_from_args(args)), "downscale": args.downscale},
+        "settings": config.to_dict(),
         "comparison": long.to_dict(orient="records"),
         "average": average_rows(long).to_dict(orient="records") if not long.empty else [],
         "failed": failures(rows),

@@ -1,7 +1,9 @@
 """``splatkit bench KIND``: benchmarks whose output is a table and a JSON file.
 
 Each benchmark is a module of :mod:`splatkit.bench` with ``DESCRIPTION``, ``add_arguments(parser)``
-and ``run(args) -> int``; modules without them (helpers) are ignored.
+and ``run(args) -> int``; modules without them (helpers) are ignored. A benchmark that runs the change
+pipeline sets ``DETECT_OPTIONS = True``: this command then adds the DetectConfig flags and hands it the
+parsed configuration as ``args.detect_config``.
 """
 
 from __future__ import annotations
@@ -10,6 +12,16 @@ import importlib
 import pkgutil
 
 import splatkit.bench
+from splatkit.commands.detect import add_detect_options, config_from_args
+
+
+def _runner(module):
+    def run(args):
+        if getattr(module, "DETECT_OPTIONS", False):
+            args.detect_config = config_from_args(args)
+        return module.run(args)
+
+    return run
 
 
 def add_parser(subparsers) -> None:
@@ -22,5 +34,7 @@ def add_parser(subparsers) -> None:
             continue
         sub = kinds.add_parser(info.name, help=module.DESCRIPTION, description=module.DESCRIPTION)
         module.add_arguments(sub)
-        sub.set_defaults(func=module.run)
+        if getattr(module, "DETECT_OPTIONS", False):
+            add_detect_options(sub)
+        sub.set_defaults(func=_runner(module))
     parser.set_defaults(func=lambda args: parser.print_help() or 2)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from splatkit.commands.detect import add_detect_options, print_summary, run_detect
+from splatkit.change import DetectConfig
+from splatkit.commands.detect import add_detect_options, config_from_args, print_summary
 
 #: Reduced but honest iteration counts (the paper: 7000 / 3000 / 3000).
-DEMO_ITERATIONS = {"ref_iters": 2000, "change_iters": 1000, "aug_iters": 600, "max_gaussians": 40_000}
+DEMO_CONFIG = DetectConfig(ref_iterations=2000, change_iterations=1000, aug_iterations=600, max_gaussians=40_000)
 DEMO_SCENE = "Cantina"
 
 
@@ -24,12 +25,15 @@ def ensure_demo_instance(data_root: Path, scene: str = DEMO_SCENE, seed: int = 0
 
 
 def handler(args) -> int:
+    import splatkit
+
     out = Path(args.out)
-    instance = ensure_demo_instance(Path(args.data), args.scene, args.seed)
-    print(f"running MV-3DCD on {instance} with {args.ref_iters}/{args.change_iters}/{args.aug_iters} iterations "
-          f"and the {args.features} features -> {out}")
-    summary = run_detect(instance, out, args)
-    print_summary(summary, out)
+    config = config_from_args(args, base=DEMO_CONFIG)
+    instance = ensure_demo_instance(Path(args.data), args.scene, config.seed)
+    print(f"running MV-3DCD on {instance} with {config.ref_iterations}/{config.change_iterations}/"
+          f"{config.aug_iterations} iterations and the {config.features} features -> {out}")
+    result = splatkit.detect(instance, out=out, config=config, progress=not args.quiet)
+    print_summary(result.summary, out)
     print(f"export the change-coloured model for a viewer: splatkit export {out} --format heatmap-splat")
     return 0
 
@@ -38,10 +42,9 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "demo", help="run the pipeline on a built-in synthetic scene and print the metrics",
         description="Generate one synthetic PASLCD-like scene (cached under --data), run `splatkit detect` on its "
-                    f"Instance_1 with reduced iteration counts ({DEMO_ITERATIONS['ref_iters']}/"
-                    f"{DEMO_ITERATIONS['change_iters']}/{DEMO_ITERATIONS['aug_iters']} instead of 7000/3000/3000, "
-                    "at most "
-                    f"{DEMO_ITERATIONS['max_gaussians']} Gaussians) "
+                    f"Instance_1 with reduced iteration counts ({DEMO_CONFIG.ref_iterations}/"
+                    f"{DEMO_CONFIG.change_iterations}/{DEMO_CONFIG.aug_iterations} instead of 7000/3000/3000, "
+                    f"at most {DEMO_CONFIG.max_gaussians} Gaussians) "
                     "and the offline EfficientNet-Lite0 features, print the metrics table and where the masks, "
                     "figures and PLY are.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -49,4 +52,4 @@ def add_parser(subparsers) -> None:
     p.add_argument("--data", default="datasets/demo", help="where the synthetic scene is generated")
     p.add_argument("--scene", default=DEMO_SCENE, help="one of the PASLCD scene names")
     add_detect_options(p)
-    p.set_defaults(func=handler, **DEMO_ITERATIONS)
+    p.set_defaults(func=handler)

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from splatkit.eval import evaluate_masks, summarize, to_markdown, write_summary, write_tables
 from splatkit.masks import index_by_stem, read_mask, resize_nearest
-from splatkit.metrics import evaluate_masks, summarize, to_markdown, write_summary, write_tables
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:

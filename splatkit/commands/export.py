@@ -90,14 +90,14 @@ def default_output(source: Path, ply: Path, fmt: str) -> Path:
 
 
 def _export_instances(g, ply: Path, out: Path, args) -> list[Path]:
-    from splatkit.export import (
+    from splatkit.change_instances import (
         change_instances,
         changed_mask,
         default_eps,
-        export_instances,
         match_instances,
         true_change_boxes,
     )
+    from splatkit.export import export_instances
 
     threshold = 0.5 if args.threshold is None else args.threshold
     eps = args.eps

@@ -41,9 +41,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="COLMAP camera model estimated before undistortion (default: %(default)s; e.g. OPENCV, PINHOLE)",
     )
     p.add_argument(
-        "--single-camera",
-        action="store_true",
-        help="one camera per set instead of one per image (all images of a set must share one size)",
+        "--camera-sharing",
+        choices=["auto", "single", "per_image"],
+        default="auto",
+        help="which photos share one camera model: auto (default: photos of one size from one camera, by EXIF), "
+        "single (all photos of a set; one size needed) or per_image",
     )
     p.add_argument(
         "--max-features", type=int, default=8192, help="SIFT features per image (default: %(default)s)"
@@ -71,7 +73,7 @@ def handler(args) -> int:
         matcher=args.matcher,
         mapper=args.mapper,
         camera_model=args.camera_model,
-        single_camera=args.single_camera,
+        camera_sharing=args.camera_sharing,
         progress=not args.no_progress,
         max_features=args.max_features,
         vocab_tree=args.vocab_tree,

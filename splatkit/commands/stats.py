@@ -16,7 +16,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("root", help="dataset root, e.g. datasets/synth-paslcd")
     p.add_argument("--out", required=True, help="output folder, e.g. figures")
-    p.add_argument("--prefix", default="dataset_stats", help="file name prefix (default: %(default)s)")
+    p.add_argument("--prefix", default="07_dataset_stats", help="file name prefix (default: %(default)s)")
     p.add_argument(
         "--examples",
         metavar="PNG",

@@ -285,7 +285,7 @@ def load_changesim_instance(seq_dir, registered_dir=None, *, stride: int = 1, ma
 # ---------------------------------------------------------------------------------------------- metrics
 def change_static_scores(preds: dict[str, np.ndarray], gts: dict[str, np.ndarray]) -> dict[str, float]:
     """ChangeSim's binary protocol: mean over images of the IoU of the Change and of the Static class."""
-    from splatkit.metrics import confusion
+    from splatkit.eval import confusion
 
     change, static = [], []
     for name, gt in gts.items():

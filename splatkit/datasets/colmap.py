@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from ..cameras import Camera
-
-_MODEL_FILES = ("cameras", "images", "points3D")
+from ..errors import InputError, MissingInputError
+from .colmap_check import MODEL_FILES as _MODEL_FILES
+from .colmap_check import check_model
 
 
 @dataclass
@@ -36,10 +37,10 @@ class ColmapModel:
 
 def _check_dir(sparse_dir: Path) -> None:
     if not sparse_dir.is_dir():
-        raise FileNotFoundError(f"COLMAP model folder not found: {sparse_dir}")
+        raise MissingInputError(f"COLMAP model folder not found: {sparse_dir}")
     for stem in _MODEL_FILES:
         if not any((sparse_dir / f"{stem}{ext}").is_file() for ext in (".bin", ".txt")):
-            raise FileNotFoundError(
+            raise MissingInputError(
                 f"COLMAP model in {sparse_dir} is incomplete: no {stem}.bin or {stem}.txt "
                 f"(a model needs cameras, images and points3D)"
             )
@@ -50,10 +51,11 @@ def read_model(sparse_dir) -> ColmapModel:
 
     Raises
     ------
-    FileNotFoundError
+    MissingInputError
         The folder or one of the model files is missing.
-    ValueError
-        The model cannot be parsed, or a camera has lens distortion.
+    InputError
+        A file is damaged (named with the byte or line), references something the model lacks, holds
+        non-finite values, or a camera has lens distortion.
     """
     # open3d must be loaded before pycolmap: the other order corrupts the heap (double free) once
     # Open3D ray casting runs in the same process (open3d 0.20 + pycolmap 4.2 wheels).
@@ -62,11 +64,15 @@ def read_model(sparse_dir) -> ColmapModel:
 
     sparse_dir = Path(sparse_dir)
     _check_dir(sparse_dir)
+    check_model(sparse_dir)
     try:
         rec = pycolmap.Reconstruction(str(sparse_dir))
     except Exception as err:  # pycolmap raises bare RuntimeErrors on malformed files
-        raise ValueError(f"cannot read the COLMAP model in {sparse_dir}: {err}") from err
-    cameras = reconstruction_cameras(rec)
+        raise InputError(f"cannot read the COLMAP model in {sparse_dir}: {err}") from err
+    try:
+        cameras = reconstruction_cameras(rec)
+    except ValueError as err:  # a distorted camera model: the message holds the undistortion command
+        raise InputError(f"{sparse_dir}: {err}") from err
     pts = list(rec.points3D.values())
     points = np.array([p.xyz for p in pts], dtype=np.float64).reshape(-1, 3)
     colors = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)

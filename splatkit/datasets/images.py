@@ -9,19 +9,24 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from ..errors import InputError, MissingInputError
+
 #: Extensions treated as images when listing a folder.
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+#: What Pillow raises for a damaged or hostile file: its plugins raise SyntaxError and ValueError
+#: besides OSError, and DecompressionBombError for a header claiming a huge size.
+DECODE_ERRORS = (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError, Image.DecompressionBombError)
 
 
 def _open(path) -> Image.Image:
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"image file not found: {path}")
+        raise MissingInputError(f"image file not found: {path}")
     try:
         img = Image.open(path)
         img.load()
-    except (UnidentifiedImageError, OSError) as err:
-        raise ValueError(f"cannot read image {path}: {err}") from err
+    except DECODE_ERRORS as err:
+        raise InputError(f"cannot read image {path}: {err}; re-export it or remove it from the folder") from err
     return img
 
 
@@ -41,7 +46,7 @@ def load_image(path, size: tuple[int, int] | None = None) -> np.ndarray:
     img = _open(path).convert("RGB")
     if size is not None and tuple(img.size) != tuple(size):
         img = img.resize(
-            tuple(int(s) for s in size),
+            (int(size[0]), int(size[1])),
             Image.Resampling.BOX if img.width >= size[0] else Image.Resampling.BICUBIC,
         )
     return np.asarray(img, dtype=np.float32) / 255.0
@@ -63,7 +68,7 @@ def load_mask(path, size: tuple[int, int] | None = None) -> np.ndarray:
     img = _open(path)
     img = img.convert("L")
     if size is not None and tuple(img.size) != tuple(size):
-        img = img.resize(tuple(int(s) for s in size), Image.Resampling.NEAREST)
+        img = img.resize((int(size[0]), int(size[1])), Image.Resampling.NEAREST)
     return np.asarray(img) > 127
 
 

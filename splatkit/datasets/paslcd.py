@@ -12,6 +12,7 @@ A plain COLMAP folder (``images/`` + ``sparse/0``) loads too: all views are refe
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -20,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..cameras import Camera
+from ..errors import ConfigError, InputError, MissingInputError
 from .colmap import read_model
-from .images import IMAGE_EXTENSIONS, load_image, load_mask
+from .images import DECODE_ERRORS, IMAGE_EXTENSIONS, load_image, load_mask
 
 
 def is_inference_name(name: str) -> bool:
@@ -59,13 +61,9 @@ class View:
         """(H, W) bool at the camera's size (nearest resize), or None without a mask."""
         if self.mask_path is None:
             return None
-        from PIL import Image
-
-        with Image.open(self.mask_path) as im:
-            native = im.size
+        native = _image_size(self.mask_path)
         if native != self.camera.size and not self._warned:
-            with Image.open(self.image_path) as im:
-                full = im.size
+            full = _image_size(self.image_path)
             if native != full:  # masks of the image's own size are just downscaled: no surprise
                 warnings.warn(
                     f"gt mask {self.mask_path} is {native[0]}x{native[1]} but image {self.image_path.name} "
@@ -108,10 +106,38 @@ class Instance:
         return [v.camera for v in self.reference + self.inference]
 
 
+def _positive_number(value) -> bool:
+    try:
+        return math.isfinite(float(value)) and float(value) > 0
+    except (TypeError, ValueError):
+        return False
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the file's header, raising :class:`InputError` for an unreadable file."""
+    from PIL import Image
+
+    if not path.is_file():
+        raise MissingInputError(f"image file not found: {path}")
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except DECODE_ERRORS as err:
+        raise InputError(f"cannot read image {path}: {err}; re-export it or remove it from the folder") from err
+
+
 def _find_masks(folder: Path) -> dict[str, Path]:
+    """Mask files of ``gt_mask/`` by stem; two files of one stem (``a.png``, ``a.jpg``) are ambiguous."""
     if not folder.is_dir():
         return {}
-    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
+    found: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in IMAGE_EXTENSIONS or p.name.startswith("."):
+            continue
+        if p.stem in found:
+            raise InputError(f"{folder}: two masks for {p.stem!r}: {found[p.stem].name} and {p.name}; remove one")
+        found[p.stem] = p
+    return found
 
 
 def load_instance(path, downscale: float = 1, *, skip_unposed: bool = False) -> Instance:
@@ -129,35 +155,38 @@ def load_instance(path, downscale: float = 1, *, skip_unposed: bool = False) -> 
 
     Raises
     ------
-    FileNotFoundError
+    MissingInputError
         No ``sparse/0`` or ``images/``, or an image of the model is missing on disk.
-    ValueError
-        An image on disk has no pose (unless ``skip_unposed``), or the model has lens distortion.
+    InputError
+        An image on disk has no pose (unless ``skip_unposed``), the model is damaged or has lens
+        distortion, or ``gt_mask/`` holds two masks of one name.
+    ConfigError
+        ``downscale`` is not a positive finite number.
     """
     root = Path(path)
     if not root.is_dir():
-        raise FileNotFoundError(f"instance folder not found: {root}")
-    if downscale <= 0:
-        raise ValueError(f"downscale must be positive, got {downscale}")
+        raise MissingInputError(f"instance folder not found: {root}")
+    if not _positive_number(downscale):
+        raise ConfigError(f"downscale must be a positive number, got {downscale!r}")
     sparse = root / "sparse" / "0"
     if not sparse.is_dir():
         hint = (
             " (found sparse/ without 0/: move the model into sparse/0)" if (root / "sparse").is_dir() else ""
         )
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{root}: no COLMAP model folder sparse/0{hint}; run SfM first "
             "(`splatkit register`) or point to a PASLCD instance folder"
         )
     images_dir = root / "images"
     if not images_dir.is_dir():
-        raise FileNotFoundError(f"{root}: no images/ folder")
+        raise MissingInputError(f"{root}: no images/ folder; put the photos of the model in {images_dir}")
     model = read_model(sparse)
     posed = {c.name for c in model.cameras}
     for cam in model.cameras:
         if not (images_dir / cam.name).is_file():
-            raise FileNotFoundError(
+            raise MissingInputError(
                 f"{root}: image {cam.name!r} is in the COLMAP model but missing on disk "
-                f"({images_dir / cam.name})"
+                f"({images_dir / cam.name}); restore it or register the images again"
             )
     on_disk = sorted(
         p.relative_to(images_dir).as_posix()
@@ -171,7 +200,7 @@ def load_instance(path, downscale: float = 1, *, skip_unposed: bool = False) -> 
             "register them (`splatkit register`) or remove them"
         )
         if not skip_unposed:
-            raise ValueError(msg + " (or pass skip_unposed=True)")
+            raise InputError(msg + " (or pass skip_unposed=True)")
         warnings.warn(msg + "; skipping them", stacklevel=2)
     masks = _find_masks(root / "gt_mask")
     reference, inference, missing = [], [], []
@@ -200,14 +229,14 @@ def iter_instance_dirs(root) -> list[Path]:
     """Instance folders ``<root>/<Scene>/Instance_k`` sorted by scene then instance (or ``root`` itself)."""
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"dataset root not found: {root}")
+        raise MissingInputError(f"dataset root not found: {root}")
     if (root / "sparse").is_dir():
         return [root]
     dirs = sorted(
         p for p in root.glob("*/*") if p.is_dir() and (p / "sparse").is_dir() and not p.name.startswith(".")
     )
     if not dirs:
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{root}: no <Scene>/<Instance>/sparse folders found (expected PASLCD layout)"
         )
     return dirs

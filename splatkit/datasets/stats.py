@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import InputError, MissingInputError
 from .images import IMAGE_EXTENSIONS, load_mask
 from .paslcd import iter_instance_dirs
 
@@ -24,6 +25,8 @@ PASLCD_ENVIRONMENT = {
 }
 GROUPS = ("add", "remove", "move")
 GROUP_LABELS = {"add": "Add", "remove": "Remove", "move": "Move/Swap"}
+#: Fields of each ``scene.json`` change that the statistics read.
+CHANGE_FIELDS = ("type", "group", "category")
 
 
 @dataclass
@@ -42,13 +45,49 @@ class DatasetStats:
     changes: pd.DataFrame
 
 
+def read_scene_json(path) -> dict:
+    """The ``scene.json`` of a synthetic instance, with the fields the statistics use checked.
+
+    Raises
+    ------
+    MissingInputError
+        The file does not exist.
+    InputError
+        It is not JSON, not an object, or ``environment`` / ``changes`` have the wrong types (named).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MissingInputError(f"{path}: no such scene.json")
+    fix = "regenerate the instance with `splatkit synth` or delete the file"
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise InputError(f"{path}: not UTF-8 text ({err}); {fix}") from None
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}: line {err.lineno} column {err.colno}: not valid JSON ({err.msg}); {fix}") from None
+    except RecursionError:
+        raise InputError(f"{path}: nested too deeply to be a scene.json; {fix}") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: expected a JSON object, got {type(meta).__name__}; {fix}")
+    if not isinstance(meta.get("environment", ""), str):
+        raise InputError(f"{path}: 'environment' must be a string, got {meta['environment']!r}; {fix}")
+    changes = meta.get("changes", [])
+    if not isinstance(changes, list):
+        raise InputError(f"{path}: 'changes' must be a list, got {type(changes).__name__}; {fix}")
+    for i, change in enumerate(changes):
+        if not isinstance(change, dict) or not all(isinstance(change.get(k), str) for k in CHANGE_FIELDS):
+            raise InputError(f"{path}: changes[{i}] must be an object with string fields "
+                             f"{', '.join(CHANGE_FIELDS)}, got {str(change)[:80]}; {fix}")
+    return meta
+
+
 def collect_stats(root) -> DatasetStats:
     """Read every ``gt_mask`` (and ``scene.json`` where present) under ``root``."""
     rows, change_rows, seen = [], [], set()
     for inst in iter_instance_dirs(root):
         scene = inst.parent.name
         meta_path = inst / "scene.json"
-        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+        meta = read_scene_json(meta_path) if meta_path.is_file() else {}
         env = meta.get("environment", PASLCD_ENVIRONMENT.get(scene, "unknown"))
         for p in sorted((inst / "gt_mask").glob("*")):
             if p.suffix.lower() in IMAGE_EXTENSIONS:
@@ -57,7 +96,7 @@ def collect_stats(root) -> DatasetStats:
             seen.add(scene)
             change_rows += [(scene, env, c["type"], c["group"], c["category"]) for c in meta["changes"]]
     if not rows:
-        raise FileNotFoundError(f"{root}: no gt_mask images found")
+        raise MissingInputError(f"{root}: no gt_mask images found; each instance needs a gt_mask/ folder")
     images = pd.DataFrame(rows, columns=["scene", "instance", "environment", "image", "changed_pct"])
     changes = pd.DataFrame(change_rows, columns=["scene", "environment", "type", "group", "category"])
     return DatasetStats(images, changes)

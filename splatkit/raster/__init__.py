@@ -6,8 +6,10 @@ to a compositing backend:
 
 * ``"torch"``: the readable reference (:mod:`~splatkit.raster.torch_backend`), any device;
 * ``"numba"``: fast CPU kernels with a hand-written backward, tested against the reference;
-* ``"auto"``: numba on the CPU when available, torch otherwise; the environment variable
-  ``SPLATKIT_RASTER_BACKEND`` overrides it.
+* ``"gsplat"``: gsplat's CUDA rasterizer (:mod:`~splatkit.raster.gsplat_backend`), CUDA tensors
+  only; it brings its own projection and binning, so the front door hands it the parameters;
+* ``"auto"``: numba on CPU tensors, gsplat on CUDA tensors when it is installed, the torch
+  reference otherwise; the environment variable ``SPLATKIT_RASTER_BACKEND`` overrides it.
 
 Depth is composited as one more colour channel, so every backend gets it for free.
 """
@@ -23,11 +25,18 @@ from dataclasses import dataclass, field
 import torch
 
 from splatkit.cameras import Camera
+from splatkit.errors import ConfigError
 from splatkit.gaussians import Gaussians
 from splatkit.raster.projection import bin_gaussians, project_gaussians
 from splatkit.raster.sh import eval_sh
 
-BACKENDS = {"torch": "splatkit.raster.torch_backend", "numba": "splatkit.raster.numba_backend"}
+BACKENDS = {
+    "torch": "splatkit.raster.torch_backend",
+    "numba": "splatkit.raster.numba_backend",
+    "gsplat": "splatkit.raster.gsplat_backend",
+}
+#: Backends whose kernels run only on CPU tensors / only on CUDA tensors.
+CPU_ONLY, CUDA_ONLY = ("numba",), ("gsplat",)
 
 __all__ = ["RenderOutput", "Stream", "rasterize", "change_stream", "resolve_backend", "camera_tensors"]
 
@@ -77,17 +86,44 @@ class RenderOutput:
     means2d: torch.Tensor | None = None
 
 
-def resolve_backend(name: str, device: torch.device) -> str:
-    """The backend that ``name`` means on ``device`` (``auto`` honours ``SPLATKIT_RASTER_BACKEND``)."""
+def resolve_backend(name: str, device: torch.device | str = "cpu") -> str:
+    """The backend that ``name`` means for tensors on ``device``.
+
+    ``"auto"`` honours ``SPLATKIT_RASTER_BACKEND``, then picks numba on the CPU (when importable),
+    gsplat on CUDA (when installed) and the torch reference otherwise.
+
+    Raises
+    ------
+    ConfigError
+        Unknown name, or a backend that cannot run on ``device`` (numba on CUDA, gsplat on the CPU).
+    """
+    device = torch.device(device)
+    source = "backend"
+    if name == "auto" and os.environ.get("SPLATKIT_RASTER_BACKEND", "auto") != "auto":
+        name, source = os.environ["SPLATKIT_RASTER_BACKEND"], "SPLATKIT_RASTER_BACKEND"
     if name == "auto":
-        name = os.environ.get("SPLATKIT_RASTER_BACKEND", "auto")
-    if name == "auto":
-        if device.type == "cpu" and importlib.util.find_spec(BACKENDS["numba"]) is not None:
+        if device.type == "cpu" and _installed("numba"):
             return "numba"
+        if device.type == "cuda" and _installed("gsplat"):
+            return "gsplat"
         return "torch"
     if name not in BACKENDS:
-        raise ValueError(f"unknown rasterizer backend {name!r}; choose one of {sorted(BACKENDS)} or 'auto'")
+        raise ConfigError(f"unknown rasterizer {source} {name!r}; choose one of {sorted(BACKENDS)} or 'auto'")
+    if name in CPU_ONLY and device.type != "cpu":
+        raise ConfigError(f"rasterizer {source} {name!r} runs on the CPU only, the Gaussians are on {device}; "
+                          "use backend 'torch' or 'gsplat' on CUDA (or 'auto')")
+    if name in CUDA_ONLY and device.type != "cuda":
+        raise ConfigError(f"rasterizer {source} {name!r} needs CUDA tensors, the Gaussians are on {device}; "
+                          "train with device 'cuda' (or 'auto'), or use backend 'numba' or 'torch' on the CPU")
     return name
+
+
+def _installed(package: str) -> bool:
+    """Whether ``package`` can be imported (looked up without importing it)."""
+    try:
+        return importlib.util.find_spec(package) is not None
+    except (ImportError, ValueError):  # ValueError: a module in sys.modules without a spec
+        return False
 
 
 def camera_tensors(camera: Camera, device, dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -103,13 +139,14 @@ def view_directions(means: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
 
 def change_stream(gaussians: Gaussians, camera: Camera, sh_degree: int | None = None) -> Stream:
     """The change stream of MV-3DCD: value c̃ (SH-evaluated, ``max(SH + 0.5, 0)``) with opacity α̃."""
-    if not gaussians.has_change:
+    change, change_logits = gaussians.change, gaussians.change_opacity_logits
+    if change is None or change_logits is None:
         raise ValueError("change_stream: these Gaussians have no change channels (use Gaussians.with_change)")
     degree = gaussians.change_sh_degree if sh_degree is None else sh_degree
     _, _, center = camera_tensors(camera, gaussians.device, gaussians.means.dtype)
     dirs = view_directions(gaussians.means, center)
-    values = eval_sh(degree, gaussians.change[:, :, None], dirs)
-    return Stream(values, torch.sigmoid(gaussians.change_opacity_logits))
+    values = eval_sh(degree, change[:, :, None], dirs)
+    return Stream(values, torch.sigmoid(change_logits))
 
 
 def rasterize(
@@ -138,7 +175,9 @@ def rasterize(
     extra : mapping of name -> Stream, optional
         At most one extra stream, e.g. ``{"change": change_stream(g, camera)}``, composited in
         the same pass as the colour (shared projection, binning and depth order).
-    backend : {"auto", "torch", "numba"}
+    backend : {"auto", "torch", "numba", "gsplat"}
+        See :func:`resolve_backend`; a backend that cannot run on the Gaussians' device raises
+        :class:`~splatkit.errors.ConfigError`.
     check_finite : bool
         Raise ``ValueError`` on NaN / infinite parameters (default). A full pass over every
         parameter: the training loop validates its input once and skips it per step.
@@ -170,7 +209,13 @@ def rasterize(
             out.rgb = out.alpha = out.depth = None
         return out
 
-    module = importlib.import_module(BACKENDS[resolve_backend(backend, device)])
+    resolved = resolve_backend(backend, device)
+    if resolved == "gsplat":
+        from splatkit.raster.gsplat_backend import render
+
+        # gsplat projects, evaluates the SH and bins in its own fused kernels.
+        return render(gaussians, viewmat, K, width, height, bg, degree, extra, rgb=rgb)
+    module = importlib.import_module(BACKENDS[resolved])
     # A backend may bring fused projection / SH kernels; they must equal the reference's (tested).
     project = getattr(module, "project_gaussians", project_gaussians)
     projected = project(gaussians.means, gaussians.quats, gaussians.scales, viewmat, K, width, height)

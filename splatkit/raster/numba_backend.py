@@ -46,8 +46,11 @@ import torch
 from numba import njit, prange
 
 from splatkit.raster.numba_project import project_gaussians, sh_colors
+from splatkit.raster.numba_threads import configure_numba
 from splatkit.raster.projection import TILE, Projected, TileBins, tile_rects
 from splatkit.raster.torch_backend import ALPHA_MAX, ALPHA_MIN, POWER_MIN, T_MIN
+
+configure_numba()
 
 # The front door picks up project_gaussians / sh_colors / bin_gaussians from a backend module.
 __all__ = ["composite", "bin_gaussians", "project_gaussians", "sh_colors"]

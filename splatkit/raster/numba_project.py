@@ -30,8 +30,11 @@ import numpy as np
 import torch
 from numba import njit, prange
 
+from splatkit.raster.numba_threads import configure_numba
 from splatkit.raster.projection import DILATION, NEAR_PLANE, SIGMA_EXTENT, Projected
 from splatkit.raster.sh import C0, C1, C2, C3
+
+configure_numba()
 
 __all__ = ["project_gaussians", "sh_colors"]
 

@@ -4,7 +4,7 @@ Each tile's Gaussians are laid out front to back in a padded ``(tiles, K, 256)``
 composited with ``cumprod``; tiles are processed in chunks so memory stays bounded by
 ``max_elements`` regardless of the scene size. Faster backends are tested against this one.
 
-Compositing rules (the rasterizer contract, DESIGN.md):
+Compositing rules (the rasterizer contract, docs/DESIGN.md):
 
 * ``power = -½ dᵀ Σ⁻¹ d`` with ``d`` from the Gaussian centre to the pixel centre; the Gaussian's
   support is its 3-sigma ellipse (``power >= -4.5``), so the image does not depend on the tiling.
@@ -110,7 +110,7 @@ def composite(
     channels = colors.shape[1]
     out = torch.zeros(n_tiles, n_pix, channels, device=device, dtype=dtype)
     out_alpha = torch.zeros(n_tiles, n_pix, device=device, dtype=dtype)
-    if has_extra:
+    if extra_values is not None:
         out_extra = torch.zeros(n_tiles, n_pix, extra_values.shape[1], device=device, dtype=dtype)
         out_extra_alpha = torch.zeros(n_tiles, n_pix, device=device, dtype=dtype)
 
@@ -139,13 +139,13 @@ def composite(
         weights = _weights(_alpha(opacities[gid], falloff, inside))  # (T, K, P)
         out = out.index_put((tiles,), torch.einsum("tkp,tkc->tpc", weights, colors[gid]))
         out_alpha = out_alpha.index_put((tiles,), weights.sum(1))
-        if has_extra:
+        if extra_values is not None and extra_opacities is not None:
             weights_extra = _weights(_alpha(extra_opacities[gid], falloff, inside))
             out_extra = out_extra.index_put((tiles,), torch.einsum("tkp,tkc->tpc", weights_extra, extra_values[gid]))
             out_extra_alpha = out_extra_alpha.index_put((tiles,), weights_extra.sum(1))
 
     image = out + (1.0 - out_alpha)[..., None] * background
-    results = [_untile(image, bins, width, height), _untile(out_alpha, bins, width, height)]
+    results: list[torch.Tensor | None] = [_untile(image, bins, width, height), _untile(out_alpha, bins, width, height)]
     if has_extra:
         results += [_untile(out_extra, bins, width, height), _untile(out_extra_alpha, bins, width, height)]
     else:

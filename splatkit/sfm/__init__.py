@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 
 from .align import align_to_reference
-from .inputs import _check_single_camera, _image_sizes, _list_images, instance_names
+from .cameras import camera_groups
+from .inputs import _image_sizes, _list_images, instance_names
 from .report import ImageReport, RegistrationResult, _check_outcome, _say, _summarise, _write_report
 from .stages import (
     MAPPERS,
@@ -65,7 +66,7 @@ def register(
     matcher: str = "exhaustive",
     mapper: str = "incremental",
     camera_model: str = "SIMPLE_RADIAL",
-    single_camera: bool = False,
+    camera_sharing: str = "auto",
     progress: bool = True,
     max_features: int = 8192,
     vocab_tree: str | None = None,
@@ -91,8 +92,10 @@ def register(
         rotation disagreement is reported (and warned about above one degree) in ``registration.json``.
     camera_model : str
         COLMAP model estimated before undistortion (``SIMPLE_RADIAL``, ``OPENCV``, ``PINHOLE`` ...).
-    single_camera : bool
-        One camera per set (reference, inference) instead of one per image; needs one image size per set.
+    camera_sharing : {"auto", "single", "per_image"}
+        Which photos of a set share one camera model: ``"auto"`` the photos of one size taken with one
+        camera (EXIF make, model and focal length; size alone without EXIF), ``"single"`` all photos of a
+        set (one size needed), ``"per_image"`` none. Photos that share a camera undistort to one size.
     progress : bool
         Print stage progress to stderr.
     max_features : int
@@ -118,7 +121,7 @@ def register(
     FileNotFoundError
         A folder is missing.
     ValueError
-        Too few or unreadable images, mixed sizes with ``single_camera``, a reference set that does
+        Too few or unreadable images, mixed sizes with ``camera_sharing="single"``, a reference set that does
         not reconstruct, no inference image registered, or ``out`` exists without ``overwrite``.
     """
     import pycolmap
@@ -134,11 +137,11 @@ def register(
             f"--matcher vocabtree needs a vocabulary tree file (--vocab-tree PATH), got {vocab_tree!r}")
     if out.exists() and not overwrite:
         raise ValueError(f"output folder {out} already exists; choose another --out or pass --overwrite")
+    if camera_sharing not in ("auto", "single", "per_image"):
+        raise ValueError(f"unknown camera_sharing {camera_sharing!r}; choose auto, single or per_image")
     ref_paths, inf_paths = _list_images(ref_images, "reference"), _list_images(inf_images, "inference")
-    for paths, which in ((ref_paths, "reference"), (inf_paths, "inference")):
-        sizes = _image_sizes(paths, which)
-        if single_camera:
-            _check_single_camera(sizes, which)
+    groups = {which: camera_groups(_image_sizes(paths, which), camera_sharing, which)
+              for paths, which in ((ref_paths, "reference"), (inf_paths, "inference"))}
     names = instance_names(ref_paths, inf_paths)
     ref = [names[p] for p in ref_paths]
     inf = [names[p] for p in inf_paths]
@@ -154,13 +157,13 @@ def register(
         db = work / "database.db"
         with _quiet_colmap(2):
             t = time.perf_counter()
-            for label, subset in (("reference", ref), ("inference", inf)):
+            for label in ("reference", "inference"):
                 _extract(
                     db,
                     staged,
-                    subset,
+                    [[names[p] for p in group] for group in groups[label]],
                     camera_model=camera_model,
-                    single_camera=single_camera,
+                    shared=camera_sharing != "per_image",
                     max_features=max_features,
                     num_threads=num_threads,
                     progress=progress,
@@ -215,7 +218,7 @@ def register(
             matcher=matcher,
             mapper=mapper,
             camera_model=camera_model,
-            single_camera=single_camera,
+            camera_sharing=camera_sharing,
             reference_mapping=mapping,
         )
         _replace_dir(inst, out)

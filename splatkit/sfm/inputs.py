@@ -5,13 +5,14 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from ..datasets.images import IMAGE_EXTENSIONS
+from ..datasets.images import DECODE_ERRORS, IMAGE_EXTENSIONS
+from ..errors import InputError, MissingInputError
 
 
 def _list_images(folder, which: str) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
-        raise FileNotFoundError(f"{which} image folder not found: {folder}")
+        raise MissingInputError(f"{which} image folder not found: {folder}")
     paths = sorted(
         p
         for p in folder.iterdir()
@@ -19,7 +20,7 @@ def _list_images(folder, which: str) -> list[Path]:
     )
     need = 2 if which == "reference" else 1
     if len(paths) < need:
-        raise ValueError(
+        raise InputError(
             f"{which} folder {folder} has {len(paths)} image(s) ({', '.join(IMAGE_EXTENSIONS)}); "
             f"SfM needs at least {need} {'(20+ overlapping views recommended)' if need > 1 else ''}"
         )
@@ -28,7 +29,7 @@ def _list_images(folder, which: str) -> list[Path]:
 
 def _image_sizes(paths: list[Path], which: str) -> dict[Path, tuple[int, int]]:
     """(width, height) of each image; raises naming every file that cannot be decoded."""
-    from PIL import Image, UnidentifiedImageError
+    from PIL import Image
 
     sizes, bad = {}, []
     for p in paths:
@@ -36,10 +37,10 @@ def _image_sizes(paths: list[Path], which: str) -> dict[Path, tuple[int, int]]:
             with Image.open(p) as im:
                 im.load()  # decode fully: a truncated file opens fine but fails here
                 sizes[p] = im.size
-        except (UnidentifiedImageError, OSError, ValueError) as err:
+        except DECODE_ERRORS as err:
             bad.append(f"{p.name} ({err})")
     if bad:
-        raise ValueError(
+        raise InputError(
             f"{len(bad)} {which} image(s) in {paths[0].parent} cannot be read: {'; '.join(bad[:5])}"
             f"{' ...' if len(bad) > 5 else ''}. Remove or re-export them and run again."
         )
@@ -52,7 +53,7 @@ def _check_single_camera(sizes: dict[Path, tuple[int, int]], which: str) -> None
         examples = ", ".join(
             f"{next(p.name for p, s in sizes.items() if s == d)}: {d[0]}x{d[1]}" for d in distinct[:3]
         )
-        raise ValueError(
+        raise InputError(
             f"--single-camera needs one image size per set, but the {which} images have "
             f"{len(distinct)} sizes ({examples}); drop --single-camera (one camera per image) "
             "or resize the images"

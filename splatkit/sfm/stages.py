@@ -59,18 +59,19 @@ def _open_db(db: Path):
 def _extract(
     db: Path,
     images: Path,
-    names: list[str],
+    groups: list[list[str]],
     *,
     camera_model: str,
-    single_camera: bool,
+    shared: bool,
     max_features: int,
     num_threads: int,
     progress: bool,
     label: str,
 ) -> None:
-    """SIFT features of ``names`` on the CPU, in chunks so progress can be shown.
+    """SIFT features of every image in ``groups`` on the CPU, in chunks so progress can be shown.
 
-    One camera per image unless ``single_camera``; then all chunks reuse the first chunk's camera.
+    With ``shared``, the images of one group share one camera (the first chunk creates it, the
+    later chunks reuse it); otherwise every image gets its own camera.
     """
     import pycolmap
 
@@ -80,24 +81,26 @@ def _extract(
     # Below COLMAP's 0.0067: low-texture or low-resolution captures keep more keypoints; large photos
     # are capped by max_num_features anyway.
     opts.sift.peak_threshold = 0.004
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
-    chunk = 8
-    for i in range(0, len(names), chunk):
-        mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
-        pycolmap.extract_features(
-            db,
-            images,
-            image_names=names[i : i + chunk],
-            camera_mode=mode,
-            reader_options=reader,
-            extraction_options=opts,
-            device=pycolmap.Device.cpu,
-        )
-        if single_camera and i == 0:
-            with _open_db(db) as d:
-                reader.existing_camera_id = d.read_image_with_name(names[0]).camera_id
-        _say(progress, f"features: {label} {min(i + chunk, len(names))}/{len(names)}")
+    chunk, done, total = 8, 0, sum(len(g) for g in groups)
+    for names in groups if shared else [[n for g in groups for n in g]]:
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = camera_model
+        mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
+        for i in range(0, len(names), chunk):
+            pycolmap.extract_features(
+                db,
+                images,
+                image_names=names[i : i + chunk],
+                camera_mode=mode,
+                reader_options=reader,
+                extraction_options=opts,
+                device=pycolmap.Device.cpu,
+            )
+            if shared and i == 0:
+                with _open_db(db) as d:
+                    reader.existing_camera_id = d.read_image_with_name(names[0]).camera_id
+            done += len(names[i : i + chunk])
+            _say(progress, f"features: {label} {done}/{total}")
 
 
 def _sequential_pairs(ref: list[str], inf: list[str]) -> list[tuple[str, str]]:
@@ -242,7 +245,7 @@ def _map_global(db: Path, images: Path, work: Path, ref: list[str], *, seed: int
 def _model_rank(mapper: str, rec) -> tuple[int, int]:
     """Sort key, best first: more registered reference images, then the global model.
 
-    On the synthetic suite (``benchmarks/results/sfm_mappers.md``) the global mapper registered every
+    On the synthetic suite (docs/DESIGN.md, "What the diagnostics taught") the global mapper registered every
     reference image of 17 of 20 instances, the incremental one of 11; where both registered all, the
     global model had the lower true rotation error on 8 of 11 instances, while incremental mapping bent
     around 360-degree loops it failed to close (1.2 deg on Lounge/Instance_1, 50 deg on

@@ -77,7 +77,8 @@ def _pick_inference(scene: Scene, pre: Tracer, post: Tracer, rng, size, n: int):
     """``n`` inference cameras whose changed fraction is in :data:`CHANGED_FRACTION_RANGE`."""
     traj = Trajectory(scene, rng, size)
     lo, hi = CHANGED_FRACTION_RANGE
-    kept, spare = [], []
+    kept: list[tuple[Camera, np.ndarray, np.ndarray, np.ndarray, float]] = []
+    spare: list[tuple[Camera, np.ndarray, np.ndarray, np.ndarray, float]] = []
     for tries, cam in enumerate(traj.candidates(post, "test")):
         mask, a, b = change_mask(pre, post, cam)
         frac = float(mask.mean())

@@ -49,8 +49,8 @@ class Tracer:
             inv = np.linalg.inv(obj.transform)
             for part, mesh in zip(obj.parts, obj.world_meshes()):
                 gid = self.scene.add_triangles(
-                    o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                    o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
+                    o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),  # type: ignore[call-overload]  # stub wrongly requires dtype and device
+                    o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),  # type: ignore[call-overload]  # stub wrongly requires dtype and device
                 )
                 assert gid == len(self.geoms)
                 normals = np.asarray(mesh.vertex_normals) if part.smooth else None
@@ -63,7 +63,7 @@ class Tracer:
         ``t`` is in units of the direction's length (directions need not be unit vectors).
         """
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
-        hit = {k: v.numpy() for k, v in self.scene.cast_rays(o3d.core.Tensor(rays)).items()}
+        hit = {k: v.numpy() for k, v in self.scene.cast_rays(o3d.core.Tensor(rays)).items()}  # type: ignore[call-overload]  # stub wrongly requires dtype and device
         geom = hit["geometry_ids"].astype(np.int64)
         geom[hit["geometry_ids"] == _MISS] = -1
         return {
@@ -77,7 +77,8 @@ class Tracer:
     def occluded(self, origins: np.ndarray, directions: np.ndarray, tfar: float) -> np.ndarray:
         """(N,) bool: something lies on ``origin + s * direction`` for ``s`` in (0, tfar)."""
         rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
-        return self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=tfar).numpy().astype(bool)
+        occ = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=tfar)  # type: ignore[call-overload]  # stub wrongly requires dtype and device
+        return occ.numpy().astype(bool)
 
 
 def camera_rays(camera: Camera, supersample: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

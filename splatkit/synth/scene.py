@@ -14,6 +14,7 @@ from itertools import count
 import numpy as np
 import trimesh
 
+from ..errors import InputError
 from . import shapes
 from .shapes import Part, Shape
 from .textures import Sky, random_material, recolored
@@ -71,6 +72,18 @@ class SceneObject:
         return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
 
 
+def _json_vector(d: dict, key: str, what: str) -> np.ndarray:
+    """``d[key]`` as 3 finite floats, or :class:`InputError` naming the field."""
+    try:
+        value = np.asarray(d[key], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        value = np.zeros(0)
+    if value.shape != (3,) or not np.isfinite(value).all():
+        raise InputError(f"scene.json {what} field {key!r} must be 3 finite numbers, got {str(d.get(key))[:80]}; "
+                         "regenerate the instance with `splatkit synth`")
+    return value
+
+
 @dataclass(frozen=True)
 class Light:
     """A directional (``direction`` = where light travels) or point light; linear RGB ``color``."""
@@ -88,7 +101,10 @@ class Light:
 
     @classmethod
     def from_json(cls, d: dict) -> Light:
-        return cls(d["kind"], np.asarray(d["vector"], float), np.asarray(d["color"], float))
+        """The light of a ``scene.json`` entry; raises :class:`InputError` naming a wrong field."""
+        if not isinstance(d, dict) or d.get("kind") not in ("directional", "point"):
+            raise InputError(f"scene.json light {str(d)[:80]}: 'kind' must be 'directional' or 'point'")
+        return cls(d["kind"], _json_vector(d, "vector", "light"), _json_vector(d, "color", "light"))
 
 
 @dataclass(frozen=True)
@@ -101,8 +117,17 @@ class Lighting:
 
     @classmethod
     def from_json(cls, d: dict) -> Lighting:
-        """The lighting a ``scene.json`` records (values rounded to 4 decimals by :meth:`to_json`)."""
-        return cls(np.asarray(d["ambient"], float), tuple(Light.from_json(lt) for lt in d["lights"]))
+        """The lighting a ``scene.json`` records (values rounded to 4 decimals by :meth:`to_json`).
+
+        Raises
+        ------
+        InputError
+            A field is missing or has the wrong type (named in the message).
+        """
+        if not isinstance(d, dict) or not isinstance(d.get("lights"), list):
+            raise InputError(f"scene.json lighting {str(d)[:80]}: expected an object with 'ambient' and a 'lights' "
+                             "list; regenerate the instance with `splatkit synth`")
+        return cls(_json_vector(d, "ambient", "lighting"), tuple(Light.from_json(lt) for lt in d["lights"]))
 
 
 @dataclass
@@ -348,6 +373,7 @@ def build_scene(
             objs.append(obj)
             if shape.top is None:
                 continue
+            assert shape.top_half is not None  # builders set top and top_half together
             # Right-angle yaws keep the top an axis-aligned rectangle in world coordinates.
             half = (
                 shape.top_half
@@ -464,7 +490,7 @@ def random_lighting(rng: np.random.Generator, scene: Scene) -> Lighting:
         d = -np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         sun = Light("directional", d, tint * rng.uniform(1.6, 2.6))
         return Lighting(np.array([0.55, 0.62, 0.75]) * rng.uniform(0.5, 0.9), (sun,))
-    lights = []
+    lights: list[Light] = []
     for _ in range(int(rng.integers(1, 3))):
         pos = (
             scene.target + np.array([*rng.uniform(-2.0, 2.0, 2), 0]) + np.array([0, 0, rng.uniform(1.8, 2.3)])

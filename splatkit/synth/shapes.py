@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import trimesh
@@ -84,7 +85,7 @@ def _blob(rng, r, subdivisions=2, roughness=0.25) -> trimesh.Trimesh:
 
 
 def _merge(*meshes) -> trimesh.Trimesh:
-    return trimesh.util.concatenate(list(meshes))
+    return cast(trimesh.Trimesh, trimesh.util.concatenate(list(meshes)))  # Trimesh in, Trimesh out
 
 
 def _mat(rng, **kw) -> Material:
@@ -272,10 +273,13 @@ def decal(rng, spill: bool | None = None) -> Shape:
     """A sticker (thin box) or a spill (a few flat overlapping discs): surface change, 3 mm thick."""
     spill = bool(rng.random() < 0.5) if spill is None else spill
     th = 0.003
+    kinds: tuple[str, ...]
     if spill:
         r = rng.uniform(0.05, 0.25)
         blobs = [
-            _cyl(r * rng.uniform(0.4, 0.8), th, *(rng.normal(0, r * 0.35, 2)), sections=24) for _ in range(4)
+            # the star-arg is exactly (x, y); mypy cannot see its length
+            _cyl(r * rng.uniform(0.4, 0.8), th, *(rng.normal(0, r * 0.35, 2)), sections=24)  # type: ignore[misc]
+            for _ in range(4)
         ]
         m, kinds, size = _merge(*blobs), ("plain", "noise"), r * 1.5
     else:

@@ -1,0 +1,238 @@
+"""``splatkit bench detect``: the paper-length detection run per instance, timed from a fresh start.
+
+Each instance runs :func:`splatkit.api.detect` in a fresh run folder (no stage cache to reuse) and
+in its own child process (``multiprocessing`` spawn), so that every run pays its own start-up
+(numba's cached kernels aside) and its peak resident memory is its own. Per instance it records:
+
+* ``wall_s``: seconds of the whole ``detect`` call (loading, the four stages with the candidate
+  masks, the final render, metrics and outputs); ``import_s`` the child's imports before it,
+  ``process_s`` the parent's view of the child's whole life;
+* ``stage_seconds`` and ``ms_per_step``: each training stage's seconds over its iterations (the
+  stage's other work, e.g. the hull seeds of the change stage, included);
+* ``peak_rss_mib``: ``getrusage`` max RSS of the child process; on CUDA also the peak of torch's
+  allocator (``peak_cuda_mib``);
+* the metrics of every method (mIoU, mF1) from the run's ``metrics.json``;
+* the resolved device and rasterizer backend, and the load average before / after.
+
+The JSON carries :func:`splatkit.provenance.provenance` of the configuration; a markdown table is
+written next to it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import resource
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from splatkit.change import DetectConfig
+
+DESCRIPTION = "the paper-length detect run per instance in a fresh process: wall time, stages, ms/step, peak RSS"
+#: ``splatkit bench`` adds the DetectConfig flags (--ref-iters, --device, --backend, ...) as ``args.detect_config``.
+DETECT_OPTIONS = True
+
+DEFAULT_INSTANCES = ("datasets/synth-paslcd/Cantina/Instance_1", "datasets/synth-paslcd/Pots/Instance_1")
+#: Training stages and the DetectConfig field holding their iteration count.
+STEP_STAGES = {"reference": "ref_iterations", "change": "change_iterations", "augment": "aug_iterations"}
+#: The authors' MV-3DCD runtime per PASLCD instance on a GPU (O-SCD project page, offline comparison).
+AUTHORS_SECONDS = 479
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--instances", nargs="+", default=list(DEFAULT_INSTANCES),
+                        help="instance folders (default: %(default)s)")
+    parser.add_argument("--out", default="runs/bench_detect",
+                        help="run folders go to OUT/<Scene>_<Instance>, replaced on every run (default: %(default)s)")
+    parser.add_argument("--json", default="benchmarks/results/detect/detect.json",
+                        help="result JSON; the markdown table goes next to it (default: %(default)s)")
+
+
+def run(args) -> int:
+    config = getattr(args, "detect_config", None) or DetectConfig()
+    table = bench_detect(args.instances, args.out, config, json_path=args.json)
+    print(markdown_table(table))
+    print(f"wrote {args.json} and {Path(args.json).with_suffix('.md')}")
+    return 0
+
+
+def bench_detect(instances: Sequence[str | os.PathLike], out: str | os.PathLike, config: DetectConfig, *,
+                 json_path: str | os.PathLike | None = None) -> pd.DataFrame:
+    """Run and measure the detection of each instance, each in a fresh process and run folder.
+
+    Parameters
+    ----------
+    instances : sequence of path
+        PASLCD-layout instance folders.
+    out : path
+        Parent of the run folders ``OUT/<Scene>_<Instance>``; an existing one is deleted first.
+    config : DetectConfig
+        The run's settings (device, backend and iteration counts included).
+    json_path : path, optional
+        Where to write the JSON (results + provenance); ``.md`` next to it gets the table.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per instance (see :func:`flat_row` for the columns).
+    """
+    from splatkit.errors import MissingInputError
+
+    dirs = [Path(i) for i in instances]
+    missing = [str(d) for d in dirs if not d.is_dir()]
+    if missing:
+        raise MissingInputError(f"bench detect: instance folder(s) not found: {', '.join(missing)} "
+                                "(generate the synthetic suite with `splatkit synth --out datasets/synth-paslcd`)")
+    rows = [measure_instance(d, Path(out) / _run_name(d), config) for d in dirs]
+    table = pd.DataFrame([flat_row(r) for r in rows])
+    if json_path is not None:
+        _write(Path(json_path), rows, table, config)
+    return table
+
+
+def measure_instance(instance_dir: Path, run_dir: Path, config: DetectConfig) -> dict[str, Any]:
+    """One fresh run of ``instance_dir`` into ``run_dir`` in a spawned child; the child's measurements."""
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    load_before = _load()
+    start = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        row = pool.submit(_child_run, str(instance_dir), str(run_dir), config).result()
+    row["process_s"] = time.perf_counter() - start
+    row["load_1min"] = [load_before, _load()]
+    return row
+
+
+def _child_run(instance_dir: str, run_dir: str, config: DetectConfig) -> dict[str, Any]:
+    """In the child: import, detect, and report times, peak memory, metrics (plain, picklable values)."""
+    start = time.perf_counter()
+    import torch
+
+    from splatkit.api import detect
+    from splatkit.raster import resolve_backend
+    from splatkit.train import resolve_device
+
+    device = resolve_device(config.device)
+    backend = resolve_backend(config.backend, device)
+    imported = time.perf_counter()
+    result = detect(instance_dir, out=run_dir, config=config, progress=False)
+    wall = time.perf_counter() - imported
+    stages = {k: float(v) for k, v in result.stage_seconds.items()}
+    row: dict[str, Any] = {
+        "instance": _instance_name(Path(instance_dir)),
+        "instance_dir": instance_dir,
+        "run_dir": run_dir,
+        "device": str(device),
+        "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else _cpu_name(),
+        "backend": backend,
+        "wall_s": wall,
+        "import_s": imported - start,
+        "stage_seconds": stages,
+        "ms_per_step": {stage: 1e3 * stages[stage] / getattr(result.config, field)
+                        for stage, field in STEP_STAGES.items()
+                        if stage in stages and getattr(result.config, field) > 0},
+        "peak_rss_mib": _peak_rss_mib(),
+        "n_gaussians": result.summary.get("n_gaussians"),
+        "psnr": result.summary.get("psnr"),
+        "methods": [{"method": m["method"], "miou": m["miou"], "mf1": m["mf1"]}
+                    for m in result.summary.get("methods", [])],
+    }
+    if device.type == "cuda":
+        row["peak_cuda_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
+    return row
+
+
+def flat_row(row: dict[str, Any]) -> dict[str, Any]:
+    """The table row of one measurement: times, memory, and ``miou <method>`` / ``mf1 <method>`` columns."""
+    flat = {k: row[k] for k in ("instance", "device", "backend", "wall_s", "peak_rss_mib", "n_gaussians")}
+    flat.update({f"{stage}_s": s for stage, s in row["stage_seconds"].items()})
+    flat.update({f"{stage}_ms_per_step": ms for stage, ms in row["ms_per_step"].items()})
+    for m in row["methods"]:
+        flat[f"miou {m['method']}"] = m["miou"]
+        flat[f"mf1 {m['method']}"] = m["mf1"]
+    if row["methods"]:
+        flat["final_method"] = row["methods"][-1]["method"]
+    return flat
+
+
+def markdown_table(table: pd.DataFrame) -> str:
+    """The headline columns of :func:`bench_detect`'s table as GitHub markdown."""
+    from splatkit.eval import to_markdown
+
+    if table.empty:
+        return "(no instances)"
+    cols = ["instance", "device", "backend", "wall_s", *[f"{s}_s" for s in ("reference", "candidates", "change",
+                                                                             "augment", "render")],
+            *[f"{s}_ms_per_step" for s in STEP_STAGES], "peak_rss_mib"]
+    final = table["final_method"].iloc[0] if "final_method" in table else None
+    metric_cols = [c for c in (f"miou {final}", f"mf1 {final}", "miou Feature Diff") if c in table]
+    shown = table[[c for c in cols if c in table] + metric_cols].copy()
+    for c in shown.columns:
+        if c.endswith("_s") or c.endswith("_mib") or c.endswith("_ms_per_step"):
+            shown[c] = shown[c].map(lambda v: "" if pd.isna(v) else f"{v:.1f}")  # to_markdown prints 4 decimals
+    return to_markdown(shown)
+
+
+def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConfig) -> None:
+    from splatkit.io import write_json_atomic, write_text_atomic
+    from splatkit.provenance import provenance
+
+    prov = provenance(config)
+    settings = {"iterations": {stage: getattr(config, field) for stage, field in STEP_STAGES.items()},
+                "device": config.device, "backend": config.backend, "downscale": config.downscale,
+                "authors_seconds_per_instance": AUTHORS_SECONDS}
+    write_json_atomic(path, {"benchmark": "detect", "settings": settings, "results": rows, "provenance": prov})
+    load = ", ".join(f"{r['instance']}: {_fmt(r['load_1min'][0])} / {_fmt(r['load_1min'][1])}" for r in rows)
+    commit = prov.get("git_commit") or "unknown"
+    lines = [
+        "# Detection run per instance (fresh process and run folder each)", "",
+        f"Command: `{prov['machine'].get('argv', '')}`", "",
+        f"Settings: {' / '.join(map(str, settings['iterations'].values()))} iterations "
+        f"({' / '.join(settings['iterations'])}), device {config.device}, backend {config.backend}, "
+        f"downscale {config.downscale}. Commit {commit[:12]}{' (dirty)' if prov.get('git_dirty') else ''}; "
+        f"device {rows[0]['device_name'] if rows else '-'}.", "",
+        markdown_table(table), "",
+        f"wall_s: the whole `detect` call; stage seconds per stage; ms/step = stage seconds / iterations; "
+        f"peak RSS of the run's process. The authors' MV-3DCD takes {AUTHORS_SECONDS} s per PASLCD instance "
+        "on a GPU.", "",
+        f"Load average (1 min) before / after each instance: {load}.",
+    ]
+    write_text_atomic(path.with_suffix(".md"), "\n".join(lines) + "\n")
+
+
+def _run_name(instance_dir: Path) -> str:
+    return _instance_name(instance_dir).replace("/", "_")
+
+
+def _instance_name(instance_dir: Path) -> str:
+    resolved = instance_dir.resolve()
+    return f"{resolved.parent.name}/{resolved.name}"
+
+
+def _peak_rss_mib() -> float:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB on Linux
+
+
+def _load() -> float | None:
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def _cpu_name() -> str:
+    import platform
+
+    return f"{platform.processor() or platform.machine()} x{os.cpu_count()}"
+
+
+__all__ = ["bench_detect", "measure_instance", "flat_row", "markdown_table", "DEFAULT_INSTANCES"]

@@ -1,0 +1,125 @@
+"""``splatkit batch``: Ray and sequential runs agree bit for bit; retries, failures and resuming."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from splatkit.batch import batch
+from splatkit.batch.tasks import FAULT_ENV, find_instances, injected_faults
+from splatkit.change import DetectConfig
+from splatkit.errors import ConfigError, InputError
+
+FAST = DetectConfig(ref_iterations=40, change_iterations=20, aug_iterations=10)
+NAMES = ["Tiny/Instance_1", "Tiny2/Instance_1"]
+
+
+@pytest.fixture(scope="module")
+def suite2(tiny_suite, tmp_path_factory):
+    """Two instances: the tiny suite's and a copy of it under another scene name."""
+    root = tmp_path_factory.mktemp("suite2")
+    for scene in ("Tiny", "Tiny2"):
+        shutil.copytree(tiny_suite / "Tiny", root / scene)
+    return root
+
+
+@pytest.fixture(scope="module")
+def sequential(suite2, tmp_path_factory):
+    """The batch run with ``ray="none"``."""
+    out = tmp_path_factory.mktemp("runs_none")
+    return out, batch(suite2, out=out, config=FAST, ray="none", progress=False)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=80 * 1024**2, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def methods(run_dir):
+    return json.loads((run_dir / "metrics.json").read_text())["methods"]
+
+
+def test_ray_matches_sequential_and_retries_a_failed_attempt(suite2, sequential, ray_cluster, tmp_path,
+                                                             monkeypatch):
+    seq_out, seq = sequential
+    assert [r.status for r in seq.results] == ["done", "done"]
+    monkeypatch.setenv(FAULT_ENV, "Tiny2/Instance_1:1")
+    result = batch(suite2, out=tmp_path, config=FAST, ray="local", progress=False)
+    assert [r.status for r in result.results] == ["done", "done"]
+    assert [r.attempts for r in result.results] == [1, 2]
+    for name in NAMES:
+        assert methods(tmp_path / name) == methods(seq_out / name)  # exactly: same floats
+    assert (tmp_path / "suite_long.csv").read_text() == (seq_out / "suite_long.csv").read_text()
+    log = (tmp_path / "Tiny2/Instance_1/batch.log").read_text()
+    assert "InjectedFault" in log and "attempt 2" in log
+    record = json.loads((tmp_path / "suite.json").read_text())
+    assert record["n_instances"] == 2 and "git_commit" in record["provenance"]
+    assert (tmp_path / "suite.md").is_file()
+
+
+def test_always_failing_task_is_reported_and_finished_ones_are_read(suite2, sequential, tmp_path, monkeypatch):
+    seq_out, _ = sequential
+    shutil.copytree(seq_out / NAMES[0], tmp_path / NAMES[0])  # as if interrupted after the first instance
+    stamp = (tmp_path / NAMES[0] / "metrics.json").stat().st_mtime_ns
+    monkeypatch.setenv(FAULT_ENV, "Tiny2/*:always")
+    result = batch(suite2, out=tmp_path, config=FAST, ray="none", retries=1, progress=False)
+    ok, bad = result.results
+    assert ok.status == "cached" and (tmp_path / NAMES[0] / "metrics.json").stat().st_mtime_ns == stamp
+    assert bad.status == "failed" and bad.attempts == 2 and "InjectedFault" in bad.error
+    assert bad.task.log_path.is_file()
+    record = json.loads((tmp_path / "suite.json").read_text())
+    assert {row["scene"] for row in record["long"]} == {"Tiny"}
+    assert str(bad.task.log_path) in record["failed"][NAMES[1]]
+
+
+def test_interrupted_run_resumes_from_its_stage_cache(suite2, sequential, tmp_path):
+    seq_out, _ = sequential
+    shutil.copytree(seq_out / NAMES[1], tmp_path / NAMES[1])
+    (tmp_path / NAMES[1] / "metrics.json").unlink()  # every stage finished, the outputs not written
+    result = batch(suite2, out=tmp_path, config=FAST, instances="Tiny2/*", ray="none", progress=False)
+    (run,) = result.results
+    assert run.status == "done"
+    assert all(run.summary["stage_seconds"][s] == 0 for s in ("reference", "candidates", "change", "augment"))
+    assert methods(tmp_path / NAMES[1]) == methods(seq_out / NAMES[1])
+
+
+def test_another_configuration_is_not_read_as_finished(suite2, sequential, tmp_path, monkeypatch):
+    seq_out, _ = sequential
+    shutil.copytree(seq_out / NAMES[0], tmp_path / NAMES[0])
+    monkeypatch.setenv(FAULT_ENV, "*:always")  # a rerun would fail at once: shows it was attempted
+    result = batch(suite2, out=tmp_path, config=DetectConfig(ref_iterations=41, change_iterations=20,
+                                                             aug_iterations=10),
+                   instances="Tiny/*", ray="none", retries=0, progress=False)
+    assert result.results[0].status == "failed"
+
+
+def test_cli_reads_the_finished_runs(suite2, sequential, capsys):
+    from splatkit.cli import main
+
+    seq_out, _ = sequential
+    code = main(["batch", str(suite2), "--out", str(seq_out), "--ray", "none", "--ref-iters", "40",
+                 "--change-iters", "20", "--aug-iters", "10", "--quiet"])
+    assert code == 0
+    assert "mIoU / F1 per scene and instance" in capsys.readouterr().out
+
+
+def test_inputs_from_a_csv_and_bad_inputs(suite2, tmp_path, monkeypatch):
+    csv = tmp_path / "pairs.csv"
+    csv.write_text("name,ref_dir,inf_dir\nsite/a,before,after\n")
+    (name, ref, inf), = find_instances(csv)
+    assert name == "site/a" and ref == tmp_path / "before" and inf == tmp_path / "after"
+    csv.write_text("name,ref\nx,y\n")
+    with pytest.raises(InputError, match="inf_dir"):
+        find_instances(csv)
+    with pytest.raises(ConfigError, match="--instances"):
+        find_instances(suite2, "Nope/*")
+    assert [n for n, _, _ in find_instances(suite2)] == NAMES
+    with pytest.raises(ConfigError, match="--cpus-per-task"):
+        batch(suite2, out=tmp_path / "x", ray="none", cpus_per_task=0, progress=False)
+    monkeypatch.setenv(FAULT_ENV, "Tiny/*:2,other:always")
+    assert injected_faults("Tiny/Instance_1") == 2 and injected_faults("Tiny2/Instance_1") == 0

@@ -60,6 +60,12 @@ display(nb.paper_vs_ours(paper_avg, ours, on="method"))"""),
     ("code", """rows = [nb.qualitative_panels(run, i) for i in range(min(3, len(run.instance.inference)))]
 fig = nb.show_grid(rows, columns=nb.QUALITATIVE_COLUMNS, title=run.instance.name)
 nb.save_figure(fig, s)"""),
+    ("md", "See the change in 3D: `splatkit.view` serves the run in the browser (Gaussian splats with the change "
+           "heat-map, the change instances, the cameras; click one for its change mask). Open the printed URL; "
+           "`splatkit view RUN` does the same from a shell."),
+    ("code", """import splatkit
+
+viewer = splatkit.view(run, block=False)  # serves while the kernel runs; viewer.stop() frees the port"""),
 ])
 
 notebook("01_paslcd_main_table", "PASLCD main table", "Table 3 and the supplementary per-instance tables", [
@@ -270,13 +276,13 @@ display(table2)"""),
 nb.save_figure(fig, s)"""),
 ])
 
-notebook("11_viewer_exports", "Viewer exports", "the change-coloured 3D exports (issue 7; not a paper table)", [
+notebook("11_viewer_exports", "Viewer exports", "the change-coloured 3D exports (issues 7 and 20; not a paper table)", [
     ("md", "The change-aware model as a standard 3DGS PLY, a heatmap splat, an Open3D point cloud and the 3D change "
            "instances (Open3D DBSCAN, oriented boxes). Screenshots are rendered offscreen with splatkit's own "
            "rasterizer at an inference camera. On the synthetic suite the instances are matched against the true "
            "changed objects of `scene.json` (precision / recall at 3D IoU >= 0.25); the paper reports no 3D "
            "localisation, so the table compares the 2D scores only."),
-    ("code", """from splatkit import export
+    ("code", """from splatkit import change_instances as ci, export
 from splatkit.change import render_views
 
 run = nb.run_instance(s, nb.instance_dirs(s)[0])
@@ -286,13 +292,13 @@ paths = {
     "heatmap-splat": export.export_heatmap_splat(g, out / "change_heatmap.ply"),
     "pointcloud": export.export_pointcloud(g, out / "change_points.ply"),
 }
-instances = export.change_instances(g)
+instances = ci.change_instances(g)
 export.export_instances(instances, out / "instances.json", out / "instances_boxes.ply")
 print({k: str(v) for k, v in paths.items()}, f"{len(instances)} change instance(s)")"""),
     ("code", """scene_json = run.instance.root / "scene.json"
-true_boxes = export.true_change_boxes(scene_json) if scene_json.is_file() else None
+true_boxes = ci.true_change_boxes(scene_json) if scene_json.is_file() else None
 if true_boxes is not None:
-    m = export.match_instances(instances, true_boxes)
+    m = ci.match_instances(instances, true_boxes)
     display(pd.DataFrame([{k: m[k] for k in ("n_instances", "n_true", "precision", "recall", "f1")}]))
 ours = run.table.replace({"method": {paper.OURS: "Ours"}})
 display(nb.paper_vs_ours(paper.table3_paslcd().query("scene == 'Average'"), ours, on="method"))"""),
@@ -304,8 +310,21 @@ nb.save_figure(fig, s)"""),
     ("md", "The point cloud and the instance boxes as a viewer shows them, read back from the exported PLY files:"),
     ("code", """fig = nb.pointcloud_figure(paths["pointcloud"], out / "instances_boxes.ply", true_boxes)
 nb.save_figure(fig, s, "_pointcloud")"""),
-])
+    ("md", "The interactive viewer (`splatkit view RUN`, viser): the change model as splats with the instance boxes, "
+           "the true boxes and the captured cameras. This screenshot is taken in headless Chromium by "
+           "`tests/test_viewer.py` on a small run of the tiny scene:"),
+    ("code", """from IPython.display import Image, Video
 
+display(Image(filename=str(nb.repo_root() / "figures" / "11_viewer_screenshot.png")))"""),
+    ("md", "A change fly-through along an orbit that leaves the captured views (`splatkit render RUN --path orbit "
+           "--video orbit.mp4`): RGB | change overlay | change mask, rendered at viewpoints nobody photographed."),
+    ("code", """from splatkit.viewer import load_run
+from splatkit.viewer.video import render_run_video
+
+video = out / "orbit.mp4"
+render_run_video(load_run(run), "orbit", n_frames=12 if s.smoke else 96, video=video, progress=False)
+display(Video(str(video), embed=True, html_attributes="controls loop autoplay muted"))"""),
+])
 
 def build(name: str) -> nbformat.NotebookNode:
     """The notebook ``name`` (no outputs, python3 kernel)."""

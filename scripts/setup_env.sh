@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create the project environment: system library for open3d, torch (CPU build), splatkit + dev extras.
+# Create the project environment: system library for open3d, chromium for the browser test, torch (CPU build),
+# splatkit + dev extras.
 set -euo pipefail
 PY="${1:-python3}"
 VENV="${2:-.venv}"
@@ -13,6 +14,18 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
         echo "[setup] open3d needs the system library libusb-1.0-0. Install it with:" >&2
         echo "        sudo apt-get update && sudo apt-get install -y libusb-1.0-0" >&2
         exit 1
+    fi
+fi
+
+# The viewer's browser test drives Debian's chromium (never Playwright's own browser download).
+if [ ! -x /usr/bin/chromium ]; then
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+        echo "[setup] the viewer's browser test needs chromium; installing it with apt-get"
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+    else
+        echo "[setup] the browser test (tests/test_viewer.py) skips without /usr/bin/chromium. Install it with:" >&2
+        echo "        sudo apt-get update && sudo apt-get install -y chromium" >&2
     fi
 fi
 

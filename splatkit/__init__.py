@@ -42,7 +42,7 @@ _EXPORTS = {
     "InputError": "splatkit.errors",
     "MissingInputError": "splatkit.errors",
 }
-_OPTIONAL = {"view": "splatkit.viewer", "batch": "splatkit.batch", "sweep": "splatkit.batch"}
+_OPTIONAL = {"view": "splatkit.viewer", "batch": "splatkit.batching", "sweep": "splatkit.batching"}
 
 __all__ = [
     "Camera", "ChangeMaps", "ConfigError", "DetectConfig", "DetectResult", "Gaussians", "InputError", "Instance",

@@ -26,6 +26,7 @@ import contextlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -46,14 +47,14 @@ HEATMAP_DIM = 0.25
 
 # --------------------------------------------------------------------------- file helpers
 @contextlib.contextmanager
-def _atomic_path(path: str | os.PathLike):
+def _atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (same suffix, for writers that infer the format);
     rename it onto ``path`` when the block succeeds, remove it otherwise."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
-    tmp = Path(tmp)
+    tmp = Path(tmp_name)
     tmp.chmod(0o644)  # mkstemp makes 0600; exports are meant to be shared
     try:
         yield tmp
@@ -127,7 +128,8 @@ def heatmap_gaussians(g: Gaussians, *, cmap: str = "inferno", threshold: float =
     """
     if not 0.0 <= dim <= 1.0:
         raise ValueError(f"dim must be in [0, 1], got {dim}")
-    values = change_values(g)
+    values = change_values(g)  # raises without change channels
+    assert g.change_opacity_logits is not None
     rgb = torch.from_numpy(colormap_rgb(values, cmap)).to(g.sh_dc)
     changed = torch.from_numpy(values > threshold).to(g.device)
     dimmed = torch.logit(torch.clamp(dim * g.opacities.detach(), 1e-6, 1 - 1e-6))
@@ -183,7 +185,8 @@ def export_pointcloud(g: Gaussians, path: str | os.PathLike, *, cmap: str = "inf
     pcd = change_pointcloud(g, cmap=cmap, threshold=threshold)
     path = Path(path)
     with _atomic_path(path) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+        # the stub wants PathLike; Open3D takes a str
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):  # type: ignore[arg-type]
             raise ValueError(f"{path}: Open3D could not write the point cloud (is the suffix .ply?)")
     return path
 
@@ -194,7 +197,7 @@ def instances_lineset(instances: list[ChangeInstance]):
     import open3d as o3d
 
     lines = o3d.geometry.LineSet()
-    palette = matplotlib.colormaps["tab10"].colors
+    palette = matplotlib.colormaps["tab10"].colors  # type: ignore[attr-defined]  # a ListedColormap
     for inst in instances:
         box = o3d.geometry.OrientedBoundingBox(inst.obb_center, inst.obb_rotation, inst.obb_extent)
         # The line set takes the box's colour, which this constructor leaves uninitialised.
@@ -237,7 +240,9 @@ def export_instances(instances: list[ChangeInstance], json_path: str | os.PathLi
     with _atomic_path(lineset_path) as tmp:
         if not instances:
             _write_empty_lineset(tmp)
-        elif not o3d.io.write_line_set(str(tmp), instances_lineset(instances), write_ascii=False):
+        # the stub wants PathLike; Open3D takes a str
+        elif not o3d.io.write_line_set(str(tmp), instances_lineset(instances),  # type: ignore[arg-type]
+                                       write_ascii=False):
             raise ValueError(f"{lineset_path}: Open3D could not write the line set (is the suffix .ply?)")
 
 

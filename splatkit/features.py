@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 import torch.nn.functional as F
@@ -162,6 +162,11 @@ def _resolve_efficientnet_weights(weights: str | Path | None) -> Path:
 class _LazyModel:
     """Loads the network (``self._load()``) on first use and keeps it in the extractor."""
 
+    _model: torch.nn.Module | None
+
+    def _load(self) -> torch.nn.Module:
+        raise NotImplementedError
+
     @property
     def model(self) -> torch.nn.Module:
         """The network, loaded on first use."""
@@ -206,7 +211,7 @@ class EfficientNetLite0Extractor(_LazyModel):
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, 112, 33, 33) float32."""
-        model = self.model
+        model: Any = self.model  # submodules and config are dynamic attributes
         x = resize_for_network(images.to(self.device), self.input_size)
         x = (x * 255.0 - 127.0) / 128.0
         with torch.inference_mode():
@@ -283,7 +288,7 @@ class Dinov2Extractor(_LazyModel):
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, hidden_size, 37, 37) float32."""
-        model = self.model
+        model: Any = self.model  # submodules and config are dynamic attributes
         x = resize_for_network(images.to(self.device), self.input_size)
         patch = model.config.patch_size
         grid = (x.shape[-2] // patch, x.shape[-1] // patch)

@@ -46,7 +46,7 @@ def _dc_at_least(value: float, dtype: torch.dtype) -> torch.Tensor:
     ``SH_C0 * rgb_to_sh(0) + 0.5`` rounds to -6e-8 in float32; the clamp at 0 then blocks the
     gradient of a change value initialised at 0 forever.
     """
-    dc = torch.tensor(rgb_to_sh(value), dtype=dtype)
+    dc = torch.tensor(rgb_to_sh(np.float64(value)), dtype=dtype)
     while float(SH_C0 * dc + 0.5) < value:
         dc = torch.nextafter(dc, torch.tensor(float("inf"), dtype=dtype))
     return dc
@@ -106,6 +106,7 @@ class Gaussians:
         if self.change is not None:
             if self.change.ndim != 2 or self.change.shape[0] != n:
                 raise ValueError(f"Gaussians.change must have shape (N, Kc), got {tuple(self.change.shape)}")
+            assert self.change_opacity_logits is not None  # given together with change (checked above)
             if tuple(self.change_opacity_logits.shape) != (n,):
                 raise ValueError("Gaussians.change_opacity_logits must have shape (N,)")
             _ = self.change_sh_degree
@@ -293,6 +294,7 @@ class Gaussians:
         if g.change is not None:
             for i in range(g.change.shape[1]):
                 cols[f"change_{i}"] = g.change[:, i].numpy()
+            assert g.change_opacity_logits is not None  # a model has both change fields or neither
             cols["change_opacity"] = g.change_opacity_logits.numpy()
         return cols
 

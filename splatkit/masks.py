@@ -21,6 +21,7 @@ The masks (paper Sec. 3.3, ``docs/DESIGN.md`` "Method facts"):
 from __future__ import annotations
 
 import math
+import tokenize
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -240,7 +241,7 @@ class CandidateMasks:
 
     def is_empty(self, kind: str = "fs") -> np.ndarray:
         """(B,) bool: views whose selected mask has no pixel >= 0.5."""
-        return ~(self.select(kind) >= THRESHOLD).reshape(len(self.feature), -1).any(axis=1)
+        return np.asarray(~(self.select(kind) >= THRESHOLD).reshape(len(self.feature), -1).any(axis=1))
 
 
 def _to_batch_tensor(images: np.ndarray) -> torch.Tensor:
@@ -365,7 +366,8 @@ def _load_npy(path: Path) -> np.ndarray:
                 np.lib.format.read_array_header_2_0
             shape, _, dtype = read_header(f)
             data_bytes = Path(path).stat().st_size - f.tell()
-    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as err:
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError, tokenize.TokenError, RecursionError) as err:
+        # numpy parses the header with ast and tokenize, which raise their own errors on damaged text
         raise InputError(f"{path}: not a readable .npy file ({err}); save it with numpy.save") from err
     if dtype.hasobject or dtype.kind not in "biuf":
         raise InputError(f"{path}: holds {dtype} values; a mask .npy must hold numbers (pickled objects are refused)")

@@ -35,11 +35,12 @@ def method_predictions(result: PipelineResult, instance: Instance, config: Detec
     preds = {
         "Feature Diff": result.inf_masks.feature_diff,
         "Per-view F&S": (result.inf_masks.combined >= THRESHOLD).astype(np.float32),
-        "Change-3DGS": render_masks(result.g_change, cams, alpha_filter=False, backend=config.backend).binary,
+        "Change-3DGS": render_masks(result.g_change, cams, alpha_filter=False, backend=config.backend,
+                                     device=config.device).binary,
     }
     if result.ref_masks is not None:
         preds["Change-3DGS +aug"] = render_masks(result.g_final, cams, alpha_filter=False,
-                                                 backend=config.backend).binary
+                                                 backend=config.backend, device=config.device).binary
     label = "Change-3DGS +aug +alpha" if result.ref_masks is not None else "Change-3DGS +alpha"
     if config.alpha_filter:
         preds[label] = result.maps.binary
@@ -48,8 +49,8 @@ def method_predictions(result: PipelineResult, instance: Instance, config: Detec
 
 def evaluate_run(result: PipelineResult, instance: Instance, config: DetectConfig) -> pd.DataFrame | None:
     """One row per method: mIoU, mF1, mean FP / FN pixels (None without ground truth)."""
-    gts = {v.name: v.gt_mask() for v in instance.inference}
-    gts = {k: g for k, g in gts.items() if g is not None}
+    all_gts = {v.name: v.gt_mask() for v in instance.inference}
+    gts = {k: g for k, g in all_gts.items() if g is not None}
     if not gts:
         return None
     names = [v.name for v in instance.inference]
@@ -63,12 +64,13 @@ def evaluate_run(result: PipelineResult, instance: Instance, config: DetectConfi
 def render_quality(result: PipelineResult, instance: Instance, config: DetectConfig) -> dict[str, float]:
     """PSNR (dB) of 3DGS_ref on the reference views and of Change-3DGS on the inference views."""
     from splatkit.change import train_views
-    from splatkit.train import evaluate
+    from splatkit.train import evaluate, resolve_device
 
+    device = resolve_device(config.device)
     return {
-        "reference_3dgs_on_reference_views": evaluate(result.g_ref, train_views(instance.reference),
+        "reference_3dgs_on_reference_views": evaluate(result.g_ref.to(device), train_views(instance.reference),
                                                       backend=config.backend)["psnr"],
-        "change_3dgs_on_inference_views": evaluate(result.g_final, train_views(instance.inference),
+        "change_3dgs_on_inference_views": evaluate(result.g_final.to(device), train_views(instance.inference),
                                                    backend=config.backend)["psnr"],
     }
 

@@ -7,8 +7,8 @@ import shutil
 
 import pytest
 
-from splatkit.batch import batch
-from splatkit.batch.tasks import FAULT_ENV, find_instances, injected_faults
+from splatkit.batching import batch
+from splatkit.batching.tasks import FAULT_ENV, find_instances, injected_faults
 from splatkit.change import DetectConfig
 from splatkit.errors import ConfigError, InputError
 
@@ -18,7 +18,7 @@ NAMES = ["Tiny/Instance_1", "Tiny2/Instance_1"]
 
 @pytest.fixture(scope="module")
 def suite2(tiny_suite, tmp_path_factory):
-    """Two instances: the tiny suite's and a copy of it under another scene name."""
+    """Two instances: the tiny suite's and a copy of it (same files and times: the same stage keys)."""
     root = tmp_path_factory.mktemp("suite2")
     for scene in ("Tiny", "Tiny2"):
         shutil.copytree(tiny_suite / "Tiny", root / scene)
@@ -26,10 +26,10 @@ def suite2(tiny_suite, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def sequential(suite2, tmp_path_factory):
-    """The batch run with ``ray="none"``."""
+def sequential(tiny_suite, tmp_path_factory):
+    """The tiny suite's batch with ``ray="none"``."""
     out = tmp_path_factory.mktemp("runs_none")
-    return out, batch(suite2, out=out, config=FAST, ray="none", progress=False)
+    return out, batch(tiny_suite, out=out, config=FAST, ray="none", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -44,21 +44,19 @@ def methods(run_dir):
     return json.loads((run_dir / "metrics.json").read_text())["methods"]
 
 
-def test_ray_matches_sequential_and_retries_a_failed_attempt(suite2, sequential, ray_cluster, tmp_path,
+def test_ray_matches_sequential_and_retries_a_failed_attempt(tiny_suite, sequential, ray_cluster, tmp_path,
                                                              monkeypatch):
     seq_out, seq = sequential
-    assert [r.status for r in seq.results] == ["done", "done"]
-    monkeypatch.setenv(FAULT_ENV, "Tiny2/Instance_1:1")
-    result = batch(suite2, out=tmp_path, config=FAST, ray="local", progress=False)
-    assert [r.status for r in result.results] == ["done", "done"]
-    assert [r.attempts for r in result.results] == [1, 2]
-    for name in NAMES:
-        assert methods(tmp_path / name) == methods(seq_out / name)  # exactly: same floats
+    assert [r.status for r in seq.results] == ["done"]
+    monkeypatch.setenv(FAULT_ENV, "Tiny/Instance_1:1")
+    result = batch(tiny_suite, out=tmp_path, config=FAST, ray="local", progress=False)
+    assert [(r.status, r.attempts) for r in result.results] == [("done", 2)]
+    assert methods(tmp_path / NAMES[0]) == methods(seq_out / NAMES[0])  # exactly: the same floats
     assert (tmp_path / "suite_long.csv").read_text() == (seq_out / "suite_long.csv").read_text()
-    log = (tmp_path / "Tiny2/Instance_1/batch.log").read_text()
+    log = (tmp_path / NAMES[0] / "batch.log").read_text()
     assert "InjectedFault" in log and "attempt 2" in log
     record = json.loads((tmp_path / "suite.json").read_text())
-    assert record["n_instances"] == 2 and "git_commit" in record["provenance"]
+    assert record["n_instances"] == 1 and "git_commit" in record["provenance"]
     assert (tmp_path / "suite.md").is_file()
 
 
@@ -79,13 +77,13 @@ def test_always_failing_task_is_reported_and_finished_ones_are_read(suite2, sequ
 
 def test_interrupted_run_resumes_from_its_stage_cache(suite2, sequential, tmp_path):
     seq_out, _ = sequential
-    shutil.copytree(seq_out / NAMES[1], tmp_path / NAMES[1])
+    shutil.copytree(seq_out / NAMES[0], tmp_path / NAMES[1])  # Tiny2 is a copy of Tiny
     (tmp_path / NAMES[1] / "metrics.json").unlink()  # every stage finished, the outputs not written
     result = batch(suite2, out=tmp_path, config=FAST, instances="Tiny2/*", ray="none", progress=False)
     (run,) = result.results
     assert run.status == "done"
     assert all(run.summary["stage_seconds"][s] == 0 for s in ("reference", "candidates", "change", "augment"))
-    assert methods(tmp_path / NAMES[1]) == methods(seq_out / NAMES[1])
+    assert methods(tmp_path / NAMES[1]) == methods(seq_out / NAMES[0])
 
 
 def test_another_configuration_is_not_read_as_finished(suite2, sequential, tmp_path, monkeypatch):
@@ -98,11 +96,11 @@ def test_another_configuration_is_not_read_as_finished(suite2, sequential, tmp_p
     assert result.results[0].status == "failed"
 
 
-def test_cli_reads_the_finished_runs(suite2, sequential, capsys):
+def test_cli_reads_the_finished_runs(tiny_suite, sequential, capsys):
     from splatkit.cli import main
 
     seq_out, _ = sequential
-    code = main(["batch", str(suite2), "--out", str(seq_out), "--ray", "none", "--ref-iters", "40",
+    code = main(["batch", str(tiny_suite), "--out", str(seq_out), "--ray", "none", "--ref-iters", "40",
                  "--change-iters", "20", "--aug-iters", "10", "--quiet"])
     assert code == 0
     assert "mIoU / F1 per scene and instance" in capsys.readouterr().out

@@ -11,7 +11,6 @@ from PIL import Image
 from splatkit.change import DetectConfig, Pipeline, change_targets, render_masks, render_views
 from splatkit.cli import main
 from splatkit.datasets.paslcd import load_instance
-from splatkit.report import write_outputs
 
 FAST = DetectConfig(ref_iterations=200, change_iterations=100, aug_iterations=60)
 
@@ -22,15 +21,15 @@ def instance(tiny_suite):
 
 
 @pytest.fixture(scope="module")
-def first_run(instance, tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    result = Pipeline(instance, run, FAST, progress=False).run()
-    return run, result
+def first_run(tiny_run):
+    """The session's shared tiny run (tests/conftest.py), made with FAST."""
+    assert tiny_run.config.ref_iterations == FAST.ref_iterations
+    return tiny_run.run_dir, tiny_run
 
 
 def test_pipeline_outputs_and_metrics(first_run, instance):
     run, result = first_run
-    summary = write_outputs(result, instance, run, FAST)
+    summary = result.summary
     stems = sorted(p.stem for p in (run / "masks" / "binary").iterdir())
     assert stems == sorted(v.name.rsplit(".", 1)[0] for v in instance.inference)
     for sub in ("candidates/feature", "candidates/structure", "candidates/combined", "renders/reference", "grid"):
@@ -80,8 +79,15 @@ def test_change_model_keeps_colour_model_and_learns_change(first_run):
     assert not np.array_equal(result.g_final.change.numpy(), result.g_change.change.numpy())
 
 
-def test_rerun_is_cached_and_option_change_reruns_only_downstream(first_run, instance):
-    run, _ = first_run
+def _copy_of(run, tmp_path):
+    """A private copy of the shared run folder, for tests that run other settings into it."""
+    import shutil
+
+    return shutil.copytree(run, tmp_path / "run")
+
+
+def test_rerun_is_cached_and_option_change_reruns_only_downstream(first_run, instance, tmp_path):
+    run = _copy_of(first_run[0], tmp_path)
     again = Pipeline(instance, run, FAST, progress=False).run()
     assert again.stage_seconds["reference"] == 0.0 and again.stage_seconds["change"] == 0.0
     no_alpha = Pipeline(instance, run, replace(FAST, alpha_filter=False), progress=False).run()
@@ -103,8 +109,9 @@ def test_change_targets_binarise_at_the_cut_or_pass_through():
         DetectConfig(change_target="soft")
 
 
-def test_binary_targets_render_a_stronger_change_than_continuous_ones(first_run, instance):
-    run, binary = first_run
+def test_binary_targets_render_a_stronger_change_than_continuous_ones(first_run, instance, tmp_path):
+    binary = first_run[1]
+    run = _copy_of(first_run[0], tmp_path)
     continuous = Pipeline(instance, run, replace(FAST, change_target="continuous"), progress=False).run()
     assert continuous.stage_seconds["reference"] == 0.0
     assert continuous.stage_seconds["change"] > 0.0  # the targets differ, so does the change stage's key
@@ -219,3 +226,20 @@ def test_render_cli_filters_with_the_reference_it_is_given(first_run, instance, 
     for view, mask in zip(instance.inference, expected):
         written = read_mask(out / "mask" / f"{view.name.rsplit('.', 1)[0]}.png")
         np.testing.assert_array_equal(written >= 0.5, mask >= 0.5)
+
+
+def test_final_method_beats_feature_difference(first_run, instance):
+    """The method's point, on the tiny scene at FAST settings: the lifted, alpha-filtered mask scores above
+    the per-view Feature Difference baseline (measured: Feature Diff 0.069 mIoU, final 0.198)."""
+    from splatkit.eval import evaluate_masks, summarize
+
+    _, result = first_run
+    gts = {v.name: v.gt_mask() for v in instance.inference}
+    names = [v.name for v in instance.inference]
+
+    def miou(pred):
+        return summarize(evaluate_masks(dict(zip(names, pred)), gts))["miou"]
+
+    feature_diff, final = miou(result.inf_masks.feature_diff), miou(result.maps.binary)
+    print(f"Feature Diff {feature_diff:.3f}, final {final:.3f}")
+    assert final >= feature_diff + 0.08, (feature_diff, final)

@@ -55,9 +55,11 @@ def render_and_grads(g: Gaussians, backend: str, device: str, rgb: bool = True):
     loss = (out.extra["change"][0] * w).sum() + out.extra_alpha["change"].sum()
     images = {"change": out.extra["change"], "change_alpha": out.extra_alpha["change"]}
     if rgb:
+        assert out.rgb is not None and out.depth is not None and out.alpha is not None
         loss = loss + (out.rgb * w).sum() + 0.1 * (out.depth * w).sum() + out.alpha.sum()
         images.update(rgb=out.rgb, alpha=out.alpha, depth=out.depth)
     loss.backward()
+    assert out.means2d is not None and out.means2d.grad is not None and out.radii is not None
     grads = {k: v.grad for k, v in g.tensors().items() if v.grad is not None}
     grads["means2d"] = out.means2d.grad
     cpu = lambda d: {k: v.detach().cpu() for k, v in d.items()}  # noqa: E731

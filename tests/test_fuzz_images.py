@@ -62,6 +62,7 @@ def _check_image_readers(folder, data: bytes, suffix: str) -> None:
                               and 0 <= change.min() and change.max() <= 1)
 
 
+@pytest.mark.filterwarnings("ignore:(Corrupt EXIF|Tag data larger|Truncated File|Possibly corrupt):UserWarning")
 @fuzz_settings(IMAGE_BYTES_EXAMPLES)
 @given(data=st.data(), kind=st.sampled_from(["png", "jpeg", "png16", "palette", "tiff"]))
 def test_damaged_images_give_pixels_or_error(encoded_images, tmp_path_factory, data, kind):
@@ -97,9 +98,14 @@ def _npy_bytes(array: np.ndarray) -> bytes:
 @fuzz_settings(NPY_BYTES_EXAMPLES)
 @given(data=st.data(), dtype=st.sampled_from(["float32", "float64", "uint8", "bool", "complex64", "int64"]))
 @example(data=None, dtype="object")
+@example(data=None, dtype="header-paren")  # found: numpy's header parser raised tokenize.TokenError
 def test_damaged_npy_masks_give_map_or_error(tmp_path_factory, data, dtype):
-    array = np.linspace(-1, 2, 30).reshape(5, 6).astype(dtype) if dtype != "object" else np.array([[None]])
-    raw = _npy_bytes(array) if dtype != "object" else _pickled_npy(array)
+    if dtype == "header-paren":
+        raw = _npy_bytes(np.zeros((2, 2), np.float32)).replace(b"(2, 2)", b"((2, 2)")  # unbalanced
+    elif dtype == "object":
+        raw = _pickled_npy(np.array([[None]]))
+    else:
+        raw = _npy_bytes(np.linspace(-1, 2, 30).reshape(5, 6).astype(dtype))
     path = tmp_path_factory.getbasetemp() / "fuzz.npy"
     path.write_bytes(data.draw(damaged(raw)) if data is not None else raw)
     change = valid_or_error(read_mask, path)

@@ -228,8 +228,8 @@ def _read_model_files(folder, files: dict[str, bytes]):
     model = valid_or_error(read_model, folder)
     if model is not None:  # a model that loads has finite cameras with unique names
         assert len({c.name for c in model.cameras}) == len(model.cameras)
-        assert all(np.isfinite(c.K).all() and np.isfinite(c.R).all() and np.isfinite(c.t).all()
-                   for c in model.cameras)
+        assert all(np.isfinite(c.K).all() and np.isfinite(c.t).all() and c.fx > 0 and c.fy > 0 for c in model.cameras)
+        assert all(np.allclose(c.R @ c.R.T, np.eye(3), atol=1e-6) for c in model.cameras)  # a rotation
         assert np.isfinite(model.points).all()
     return model
 
@@ -307,6 +307,18 @@ def test_binary_model_counts_are_checked(colmap_models, tmp_path_factory, data, 
     started = time.perf_counter()
     _read_model_files(tmp_path_factory.getbasetemp() / "colmap_counts", files)
     assert time.perf_counter() - started < 5.0
+
+
+@pytest.mark.parametrize("scale", [1e200, 1e-200])
+def test_quaternion_far_from_unit_length_is_refused(colmap_models, tmp_path, scale):
+    """Found by fuzzing: a quaternion of 1e200 components overflowed the norm and gave a zero rotation matrix."""
+    lines = colmap_models["txt"]["images.txt"].decode().split("\n")
+    fields = lines[1].split(" ")
+    fields[1:5] = [repr(float(f) * scale) for f in fields[1:5]]
+    lines[1] = " ".join(fields)
+    files = {**colmap_models["txt"], "images.txt": "\n".join(lines).encode()}
+    with pytest.raises(SplatkitError, match=r"images\.txt: image 1 .*not a finite rotation"):
+        read_model(_write_files(tmp_path / "m", files))
 
 
 def test_truncated_image_name_fails_at_once(colmap_models, tmp_path):

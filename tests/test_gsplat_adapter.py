@@ -98,12 +98,12 @@ def render_and_backward(g: Gaussians, backend: str, rgb: bool = True):
                     rgb=rgb)
     w = torch.linspace(0.5, 1.5, cam.width * cam.height).reshape(cam.height, cam.width)
     loss = (out.extra["change"][0] * w).sum() + (out.extra_alpha["change"] * w.T.reshape(w.shape)).sum()
-    if rgb:
-        loss = loss + (out.rgb * w).sum() + 0.1 * (out.depth * w).sum() + out.alpha.sum()
-    loss.backward()
     images = {"extra": out.extra["change"], "extra_alpha": out.extra_alpha["change"]}
     if rgb:
+        assert out.rgb is not None and out.depth is not None and out.alpha is not None
+        loss = loss + (out.rgb * w).sum() + 0.1 * (out.depth * w).sum() + out.alpha.sum()
         images.update(rgb=out.rgb, alpha=out.alpha, depth=out.depth)
+    loss.backward()
     grads = {k: v.grad.clone() for k, v in g.tensors().items() if v.grad is not None}
     return out, images, grads
 

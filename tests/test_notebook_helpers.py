@@ -75,7 +75,7 @@ def test_box_edges_are_the_twelve_edges_of_the_box():
     angle = np.deg2rad(30)
     rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     extent, centre = np.array([1.0, 2.0, 3.0]), np.array([0.5, -1.0, 2.0])
-    edges = nb._box_edges(centre, rot, extent)
+    edges = nb.box_edges(centre, rot, extent)
     assert edges.shape == (12, 2, 3)
     lengths = np.sort(np.linalg.norm(edges[:, 1] - edges[:, 0], axis=1))
     assert np.allclose(lengths, np.repeat(extent, 4))

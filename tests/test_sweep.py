@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from splatkit.batch.sweeps import check_grid, read_grid, setting_label, settings_of, sweep
+from splatkit.batching.sweeps import check_grid, read_grid, setting_label, settings_of, sweep
 from splatkit.change import DetectConfig
 from splatkit.errors import ConfigError, MissingInputError
 

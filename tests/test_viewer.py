@@ -22,9 +22,7 @@ SMALL_RUN = ["--ref-iters", "120", "--change-iters", "60", "--no-aug", "--quiet"
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
-VIEWPORT = {"width": 960, "height": 540}
-#: The control panel floats over the right of the canvas: pixel statistics use the part left of it.
-CANVAS_COLUMNS = 600
+VIEWPORT = {"width": 800, "height": 450}
 SCREENSHOT = Path(__file__).resolve().parents[1] / "figures" / "11_viewer_screenshot.png"
 
 
@@ -59,6 +57,16 @@ def test_load_run_reads_models_cameras_and_true_boxes(small_run):
     assert len(run.reference_views) == 16 and len(run.inference_views) == 6
     assert run.true_boxes_path is not None and run.true_boxes_path.name == "scene.json"
     assert run.template.size == (128, 72) and run.frame.radius > 0
+
+
+def test_load_run_takes_an_in_memory_result(small_run):
+    from types import SimpleNamespace
+
+    on_disk = load_run(small_run)
+    result = SimpleNamespace(g_final=on_disk.change_model, g_ref=on_disk.reference_model)
+    run = load_run(SimpleNamespace(result=result, instance=on_disk.instance, run_dir=small_run))
+    assert run.change_model is not None and len(run.inference_views) == 6
+    assert np.allclose(run.frame.center, on_disk.frame.center)
 
 
 def test_run_downscale_from_the_masks_when_the_config_has_none(small_run):
@@ -156,29 +164,41 @@ def _launch_chromium(playwright):
         pytest.skip(f"headless Chromium cannot start: {err}")
 
 
-def _screenshot(page) -> np.ndarray:
-    from PIL import Image
+def _canvas(page) -> np.ndarray:
+    """(H, W, 3) uint8 pixels of the WebGL canvas (viser keeps its drawing buffer), composited on white.
+
+    Reading the canvas is much faster than a page screenshot with software WebGL, and leaves out the
+    GUI panel and the HTML labels floating over it.
+    """
+    import base64
     import io
 
-    return np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))[:, :CANVAS_COLUMNS]
+    from PIL import Image
+
+    data = page.evaluate("""() => {
+        const canvases = [...document.querySelectorAll('canvas')];
+        const largest = canvases.reduce((a, b) => (a.width * a.height >= b.width * b.height ? a : b));
+        return largest.toDataURL('image/png');
+    }""")
+    rgba = np.asarray(Image.open(io.BytesIO(base64.b64decode(data.split(",", 1)[1]))).convert("RGBA"), float)
+    alpha = rgba[..., 3:] / 255.0
+    return (rgba[..., :3] * alpha + 255.0 * (1 - alpha)).round().astype(np.uint8)
 
 
-def _changed_share(a: np.ndarray, b: np.ndarray) -> float:
-    """Share of the pixels that differ by more than 24 (of 765) between two screenshots."""
-    return float((np.abs(a.astype(int) - b).sum(-1) > 24).mean())
+def _not_blank(shot: np.ndarray) -> bool:
+    return shot.std() > 20 and len(np.unique(shot.reshape(-1, 3) // 16, axis=0)) > 50
 
 
-def _settled(page, previous: np.ndarray | None = None, timeout: float = 40.0) -> np.ndarray:
-    """The screenshot once it stops changing (and differs from ``previous``, when given)."""
-    deadline, last = time.monotonic() + timeout, None
+def _wait_for(page, condition, what: str, timeout: float = 90.0) -> np.ndarray:
+    """The canvas once two readings in a row meet ``condition`` (the splats are drawn and settled)."""
+    deadline, met = time.monotonic() + timeout, 0
     while time.monotonic() < deadline:
-        time.sleep(0.7)
-        shot = _screenshot(page)
-        differs = previous is None or _changed_share(shot, previous) > 1e-3
-        if last is not None and differs and _changed_share(shot, last) < 1e-4 and shot.std() > 10:
+        time.sleep(0.5)
+        shot = _canvas(page)
+        met = met + 1 if condition(shot) else 0
+        if met == 2:
             return shot
-        last = shot
-    raise AssertionError("the viewer's canvas did not settle (splats not loaded?)")
+    raise AssertionError(f"the viewer did not show {what} within {timeout:.0f} s")
 
 
 def _magenta(shot: np.ndarray) -> np.ndarray:
@@ -201,27 +221,27 @@ def test_browser_shows_the_splats_and_the_change(viewer):
         browser = _launch_chromium(p)
         try:
             page = browser.new_page(viewport=VIEWPORT)
+            page.set_default_timeout(120_000)  # software WebGL on shared cores can be slow to draw a frame
             page.goto(viewer.url)
+            page.wait_for_selector("canvas")
             # The "software WebGL" notice would cover the scene (SwiftShader is software WebGL).
             page.add_style_tag(content=".mantine-Notification-root{display:none !important}")
-            viewer.set_mode("rgb")
             viewer.show_overlays(instances=True, true_boxes=True, cameras=True)
-            _settled(page)
-            SCREENSHOT.parent.mkdir(exist_ok=True)
-            page.screenshot(path=str(SCREENSHOT))
-            viewer.show_overlays(instances=False, true_boxes=False, cameras=False)
-            rgb = _settled(page, None)
             viewer.set_mode("highlight")
-            high = _settled(page, rgb)
+            high = _wait_for(page, lambda shot: _magenta(shot).mean() > 0.002,
+                             "the changed Gaussians in magenta (highlight mode)")
+            where = _magenta(high)
             viewer.set_mode("heatmap")
-            heat = _settled(page, high)
+            heat = _wait_for(page, lambda shot: _warm(shot)[where].mean() > 0.5,
+                             "the heat-map's change colours where the changed Gaussians are")
+            viewer.set_mode("rgb")
+            rgb = _wait_for(page, lambda shot: _not_blank(shot) and _magenta(shot).mean() < 0.2 * where.mean(),
+                            "the RGB splats")
+            SCREENSHOT.parent.mkdir(exist_ok=True)
+            page.screenshot(path=str(SCREENSHOT))  # with the GUI and labels, for docs/VIEWER.md
         finally:
             browser.close()
-    colours = len(np.unique(rgb.reshape(-1, 3) // 16, axis=0))
-    assert rgb.std() > 20 and colours > 50, "the canvas is blank"
-    where = _magenta(high)
-    assert where.mean() > 0.002, "highlight mode shows no changed Gaussians"
+    assert _not_blank(rgb), "the canvas is blank"
     assert _magenta(rgb).mean() < 0.2 * where.mean()
-    # where the changed Gaussians are, the heat-map shows its change colours, and far more than RGB does there
-    assert _warm(heat)[where].mean() > 0.5
+    # where the changed Gaussians are, the heat-map shows its change colours, far more than RGB does there
     assert _warm(heat)[where].mean() > 2 * _warm(rgb)[where].mean() + 0.1

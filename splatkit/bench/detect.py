@@ -185,7 +185,8 @@ def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConf
     from splatkit.provenance import provenance
 
     prov = provenance(config)
-    settings = {"iterations": {stage: getattr(config, field) for stage, field in STEP_STAGES.items()},
+    iterations = {stage: getattr(config, field) for stage, field in STEP_STAGES.items()}
+    settings = {"iterations": iterations,
                 "device": config.device, "backend": config.backend, "downscale": config.downscale,
                 "authors_seconds_per_instance": AUTHORS_SECONDS}
     write_json_atomic(path, {"benchmark": "detect", "settings": settings, "results": rows, "provenance": prov})
@@ -194,8 +195,8 @@ def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConf
     lines = [
         "# Detection run per instance (fresh process and run folder each)", "",
         f"Command: `{prov['machine'].get('argv', '')}`", "",
-        f"Settings: {' / '.join(map(str, settings['iterations'].values()))} iterations "
-        f"({' / '.join(settings['iterations'])}), device {config.device}, backend {config.backend}, "
+        f"Settings: {' / '.join(map(str, iterations.values()))} iterations ({' / '.join(iterations)}), "
+        f"device {config.device}, backend {config.backend}, "
         f"downscale {config.downscale}. Commit {commit[:12]}{' (dirty)' if prov.get('git_dirty') else ''}; "
         f"device {rows[0]['device_name'] if rows else '-'}.", "",
         markdown_table(table), "",

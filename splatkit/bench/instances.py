@@ -293,7 +293,7 @@ def totals(rows: list[dict]) -> list[dict]:
 
 def recall_by_type(rows: list[dict]) -> list[dict]:
     """Per change type over all runs: true boxes, visible ones, matched, recall, recall of the visible."""
-    out = {}
+    out: dict[str, dict] = {}
     for r in rows:
         for t in r["truth"]:
             c = out.setdefault(t["type"], {"type": t["type"], "n_true": 0, "n_visible": 0, "matched": 0,
@@ -340,7 +340,7 @@ def _load_rows(entries: list[tuple[str, Path]]) -> list[np.ndarray]:
 
     images = [Image.open(path).convert("RGB") for _, path in entries]
     size = images[0].size
-    return [np.asarray(im if im.size == size else im.resize(size, Image.NEAREST)) for im in images]
+    return [np.asarray(im if im.size == size else im.resize(size, Image.Resampling.NEAREST)) for im in images]
 
 
 def suite_figure(runs: list[tuple[str, Path]], path, *, view: str | None = None,

@@ -38,6 +38,7 @@ import statistics
 import subprocess
 import sys
 import time
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -98,6 +99,7 @@ def make_scene(n: int, width: int, height: int, *, seed: int = 0) -> tuple[Gauss
     g.opacity_logits[:] = 1.0 + 1.5 * torch.randn(n, generator=gen)
     g.sh_rest[:] = 0.05 * torch.randn(g.sh_rest.shape, generator=gen)
     g = g.with_change(0, value=0.0, opacity=0.2)
+    assert g.change is not None and g.change_opacity_logits is not None
     g.change[:, 0] = 0.5 * torch.randn(n, generator=gen)
     g.change_opacity_logits[:] = -1.5 + torch.randn(n, generator=gen)
     camera = Camera.look_at((0.0, -1.8, 1.4), (0.0, 1.5, 0.9), width=width, height=height, fov_x_deg=70.0)
@@ -129,9 +131,11 @@ def render_step(gaussians: Gaussians, camera: Camera, backend: str, seed: int = 
     for t in gaussians.tensors().values():
         t.grad = None
     out = rasterize(gaussians, camera, extra={"change": change_stream(gaussians, camera)}, backend=backend)
+    assert out.rgb is not None and out.alpha is not None and out.depth is not None  # rendered with rgb=True
     gen = torch.Generator().manual_seed(seed)
     terms = [out.rgb, out.alpha, out.depth, out.extra["change"], out.extra_alpha["change"]]
-    loss = sum((t * torch.rand(t.shape, generator=gen)).sum() for t in terms)
+    # a sum of tensors (terms is not empty), never the start value 0
+    loss = cast(torch.Tensor, sum((t * torch.rand(t.shape, generator=gen)).sum() for t in terms))
     loss.backward()
 
 
@@ -336,7 +340,7 @@ def run(args) -> int:
     print("-" * len(header))
     for width, height in sizes:
         for n in counts:
-            row = {"width": width, "height": height, "gaussians": n}
+            row: dict[str, Any] = {"width": width, "height": height, "gaussians": n}
             for backend in backends:
                 repeats = args.torch_repeats if backend == "torch" else args.repeats
                 warmup = 0 if backend == "torch" else 1  # numba: JIT / cache load

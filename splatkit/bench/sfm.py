@@ -17,6 +17,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -95,7 +96,7 @@ def pose_errors(registered_dir, truth_dir) -> dict:
     est = read_model(Path(registered_dir) / "sparse" / "0").cameras
     _, _, _, errors = align_to_reference(est, truth)
     extent = camera_extent(truth)
-    row = {"extent": extent}
+    row: dict[str, Any] = {"extent": extent}
     for which in ("reference", "inference"):
         errs = [e for n, e in errors.items() if is_inference_name(n) == (which == "inference")]
         rot = [e["rotation_deg"] for e in errs] or [float("nan")]

@@ -106,6 +106,7 @@ def score_run(instance: Instance, run_dir, config: DetectConfig, stems) -> dict[
     config = config.resolved(instance)
     result = Pipeline(instance, run_dir, config, progress=False).run()
     table = evaluate_run(result, restrict_ground_truth(instance, stems), config)
+    assert table is not None, "the restricted instance has no ground truth"
     return {r.pop("method"): r for r in table.to_dict(orient="records")}
 
 

@@ -1,14 +1,14 @@
 """``splatkit bench suite``: the paper's Table 3 on a PASLCD-layout root (real or synthetic).
 
-A :func:`splatkit.batch.batch` with the suite's settings: ``detect`` on every instance (in this process
+A :func:`splatkit.batching.batch` with the suite's settings: ``detect`` on every instance (in this process
 or on Ray; stage caches make re-runs resume), then mIoU and F1 per scene and instance for Feature
 Diff, per-view F&S and Change-3DGS (+aug, +alpha), with the averages and the relative loss of
-Instance_2 (different lighting) against Instance_1 (:mod:`splatkit.batch.tables`).
+Instance_2 (different lighting) against Instance_1 (:mod:`splatkit.batching.tables`).
 """
 
 from __future__ import annotations
 
-from splatkit.batch.tables import lighting_loss, paper_table, suite_table
+from splatkit.batching.tables import lighting_loss, paper_table, suite_table
 
 DESCRIPTION = "run detect on every instance of a PASLCD-layout root and write the Table 3 summary"
 #: ``splatkit bench`` adds the DetectConfig flags and passes the parsed configuration as ``args.detect_config``.
@@ -27,8 +27,8 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from splatkit.batch import batch
-    from splatkit.batch.tables import suite_markdown
+    from splatkit.batching import batch
+    from splatkit.batching.tables import suite_markdown
     from splatkit.commands.batch import ray_kwargs, report
 
     result = batch(args.root, out=args.out, config=args.detect_config, instances=args.instances,

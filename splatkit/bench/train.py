@@ -191,6 +191,7 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
             t0 = tick("composite_bwd", t0)
             torch.autograd.backward(heads, [leaf.grad for leaf in leaves])
             t0 = tick("project_sh_bwd", t0)
+            assert m2.grad is not None  # a leaf of the loss: set by the backward pass
             stats.add(m2.grad, p.radii, cam.width, cam.height)
             t0 = tick("densify_stats", t0)
             opt.adam.step()
@@ -221,6 +222,7 @@ def run(args) -> int:
             g = g.with_change(0, value=0.5, opacity=0.1)
             rng = np.random.default_rng(0)
             for v in views:
+                assert v.image is not None  # train_views loads the images
                 v.change_target = torch.from_numpy((rng.random(v.image.shape[1:]) > 0.9).astype(np.float32))
         for mode in args.modes:
             with _mode(mode):

@@ -22,6 +22,7 @@ from splatkit.change.config import (
 from splatkit.change.pipeline import Pipeline, PipelineResult
 from splatkit.change.stages import (
     ChangeMaps,
+    add_hull_seeds,
     augment,
     change_targets,
     check_capture,
@@ -40,6 +41,6 @@ __all__ = [
     "DetectConfig", "RegistrationConfig", "ChangeMaps", "Pipeline", "PipelineResult", "fit_reference",
     "inference_candidates", "fit_change", "augment", "render_masks", "render_views", "compare", "supervision",
     "change_targets", "check_capture", "reference_extent", "instance_fingerprint", "views_fingerprint",
-    "train_views", "MASK_KINDS", "INIT_POINTS", "CHANGE_TARGETS", "CHANGE_SCHEDULES", "AUTO_GAUSSIANS_PER_PIXEL",
+    "train_views", "add_hull_seeds", "MASK_KINDS", "INIT_POINTS", "CHANGE_TARGETS", "CHANGE_SCHEDULES", "AUTO_GAUSSIANS_PER_PIXEL",
     "PAPER_CHANGE_STEPS",
 ]

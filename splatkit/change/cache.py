@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from splatkit.datasets.paslcd import Instance, View
-from splatkit.io import write_json_atomic
+from splatkit.io import atomic_output, write_json_atomic
 from splatkit.masks import CandidateMasks
 
 
@@ -59,6 +59,7 @@ class StageCache:
         return json.loads(stamp.read_text()).get("key") == key
 
     def done(self, stage: str, key: str, seconds: float) -> None:
+        """Stamp ``stage`` as finished with ``key`` (atomic; :class:`~splatkit.errors.InputError` if unwritable)."""
         write_json_atomic(self._stamp(stage), {"key": key, "seconds": round(seconds, 2)})
 
     def seconds(self, stage: str) -> float | None:
@@ -68,16 +69,23 @@ class StageCache:
 
 def save_array(path: Path, array: np.ndarray) -> None:
     """``np.save`` through a temporary file: a stage file is replaced, never written into (seeded caches
-    share files by hard link, and an interrupted run must not leave half a file)."""
-    tmp = path.with_name(path.stem + ".tmp.npy")
-    np.save(tmp, array)
-    os.replace(tmp, path)
+    share files by hard link, and an interrupted run must not leave half a file).
+
+    Raises
+    ------
+    InputError
+        The file cannot be written (a full disk, no permission); it and every other stage file keep
+        their previous content.
+    """
+    with atomic_output(path, path.with_name(path.stem + ".tmp.npy")) as tmp:
+        np.save(tmp, array)
 
 
 def save_masks(path: Path, masks: CandidateMasks) -> None:
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez_compressed(tmp, **{k: getattr(masks, k) for k in ("feature_diff", "feature", "structure", "combined")})
-    os.replace(tmp, path)
+    """The candidate masks as one compressed ``.npz``, written like :func:`save_array`."""
+    with atomic_output(path, path.with_name(path.stem + ".tmp.npz")) as tmp:
+        np.savez_compressed(tmp, **{k: getattr(masks, k) for k in ("feature_diff", "feature", "structure",
+                                                                  "combined")})
 
 
 def load_masks(path: Path) -> CandidateMasks:

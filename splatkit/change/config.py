@@ -351,6 +351,7 @@ class DetectConfig:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if dataclasses.is_dataclass(value):
+                assert not isinstance(value, type)  # a field value, not a class
                 tables.append(f"\n[{f.name}]")
                 tables += [f"{k} = {_toml_value(v)}" for k, v in dataclasses.asdict(value).items()]
             else:

@@ -163,7 +163,7 @@ class Pipeline:
 
         start = time.perf_counter()
         maps = render_masks(g_final, [v.camera for v in inst.inference], alpha_filter=cfg.alpha_filter,
-                            reference=g_ref, backend=cfg.backend)
+                            reference=g_ref, backend=cfg.backend, device=cfg.device)
         seconds["render"] = time.perf_counter() - start
         return PipelineResult(g_ref, g_change, g_final, rendered, inf_masks, ref_masks, maps, seconds)
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -69,7 +70,7 @@ def fit_reference(instance: Instance, config: DetectConfig, *, progress=True) ->
     if config.init_points == "interpolated":
         from splatkit.init_points import interpolated_points
 
-        images = [v.image.permute(1, 2, 0).numpy() for v in views]
+        images = [cast(torch.Tensor, v.image).permute(1, 2, 0).numpy() for v in views]  # with_images: set
         extra, extra_colors = interpolated_points(points, [v.camera for v in views], images, seed=config.seed)
         points, colors = np.vstack([points, extra]), np.vstack([colors, extra_colors])
     init = Gaussians.from_points(points, colors, sh_degree=config.sh_degree)
@@ -83,16 +84,29 @@ def reference_extent(instance: Instance) -> float:
     return camera_extent([v.camera for v in instance.reference])
 
 
+def _on_device(g: Gaussians, device: str) -> Gaussians:
+    """``g`` on the torch device a ``device`` setting names (no copy when it is already there)."""
+    from splatkit.train import resolve_device
+
+    target = resolve_device(device)
+    return g if g.means.device == target else g.to(target)
+
+
 @torch.no_grad()
-def render_views(g: Gaussians, cameras: list[Camera], *, backend="auto", change=False):
-    """RGB (B, H, W, 3), alpha (B, H, W) and, with ``change``, change (B, H, W) renders."""
+def render_views(g: Gaussians, cameras: list[Camera], *, backend="auto", change=False, device: str = "cpu"):
+    """RGB (B, H, W, 3), alpha (B, H, W) and, with ``change``, change (B, H, W) renders, as NumPy arrays.
+
+    The model is rendered on ``device`` (``"cpu"``, ``"cuda"``, ``"auto"``) and the images come back to the CPU.
+    """
+    g = _on_device(g, device)
     rgbs, alphas, changes = [], [], []
     for cam in cameras:
         out = rasterize(g, cam, extra={"change": change_stream(g, cam)} if change else None, backend=backend)
-        rgbs.append(out.rgb.clamp(0, 1).permute(1, 2, 0).numpy())
-        alphas.append(out.alpha.numpy())
+        assert out.rgb is not None and out.alpha is not None  # rendered with rgb=True
+        rgbs.append(out.rgb.clamp(0, 1).permute(1, 2, 0).cpu().numpy())
+        alphas.append(out.alpha.cpu().numpy())
         if change:
-            changes.append(out.extra["change"][0].clamp(0, 1).numpy())
+            changes.append(out.extra["change"][0].clamp(0, 1).cpu().numpy())
     return np.stack(rgbs), np.stack(alphas), (np.stack(changes) if change else None)
 
 
@@ -117,7 +131,8 @@ def inference_candidates(g_ref: Gaussians, instance: Instance, config: DetectCon
     alpha : (B, H, W) float32
     masks : CandidateMasks
     """
-    rendered, alpha, _ = render_views(g_ref, [v.camera for v in instance.inference], backend=config.backend)
+    rendered, alpha, _ = render_views(g_ref, [v.camera for v in instance.inference], backend=config.backend,
+                                      device=config.device)
     return rendered, alpha, compare(rendered, _stack_images(instance.inference), config, extractor)
 
 
@@ -153,9 +168,11 @@ def add_hull_seeds(init: Gaussians, instance: Instance, targets: np.ndarray, con
     from splatkit.change_seeds import added_structure_seeds
 
     cameras = [v.camera for v in instance.inference]
-    renders = [rasterize(init, cam, backend=config.backend) for cam in cameras]
-    depths = np.stack([r.depth.numpy() for r in renders])
-    alphas = np.stack([r.alpha.numpy() for r in renders])
+    on_device = _on_device(init, config.device)
+    renders = [rasterize(on_device, cam, backend=config.backend) for cam in cameras]
+    # rendered with rgb=True: depth and alpha are set
+    depths = np.stack([cast(torch.Tensor, r.depth).cpu().numpy() for r in renders])
+    alphas = np.stack([cast(torch.Tensor, r.alpha).cpu().numpy() for r in renders])
     if not (alphas >= THRESHOLD).any():
         warnings.warn(f"{instance.name}: 3DGS_ref renders nothing opaque at the inference poses (are they registered "
                       "in the reference's frame?); no hull seeds", stacklevel=3)
@@ -183,7 +200,8 @@ def augment(
     ref_masks : CandidateMasks
         The candidate masks of the reference views (what augmentation added).
     """
-    rendered, _, _ = render_views(g_change, [v.camera for v in instance.reference], backend=config.backend)
+    rendered, _, _ = render_views(g_change, [v.camera for v in instance.reference], backend=config.backend,
+                                  device=config.device)
     ref_masks = compare(rendered, _stack_images(instance.reference), config, extractor)
     ref_targets = change_targets(ref_masks.select(config.masks if config.masks in MASK_KINDS else "fs"), config)
     views = train_views(instance.inference, inf_targets, with_images=False)
@@ -194,7 +212,7 @@ def augment(
 
 
 def render_masks(g: Gaussians, cameras: list[Camera], *, alpha_filter: bool = True, reference: Gaussians | None = None,
-                 backend="auto") -> ChangeMaps:
+                 backend="auto", device: str = "cpu") -> ChangeMaps:
     """Stage 5: the multi-view change masks of any cameras (inference, held-out or a camera path).
 
     Parameters
@@ -209,6 +227,8 @@ def render_masks(g: Gaussians, cameras: list[Camera], *, alpha_filter: bool = Tr
         low where the reference capture saw nothing, which is what the filter removes. Without it
         the change model's own alpha is used; that one is also low where an object was removed and
         the surface behind it was not reconstructed, and the filter then cuts true changes.
+    backend, device : str
+        Rasterizer and torch device (see :class:`DetectConfig`).
 
     Returns
     -------
@@ -221,9 +241,9 @@ def render_masks(g: Gaussians, cameras: list[Camera], *, alpha_filter: bool = Tr
     if not cameras:
         return ChangeMaps(np.zeros((0, 1, 1), np.float32), np.zeros((0, 1, 1), np.float32),
                           np.zeros((0, 1, 1), np.float32))
-    _, alpha, change = render_views(g, cameras, backend=backend, change=True)
+    _, alpha, change = render_views(g, cameras, backend=backend, change=True, device=device)
     if reference is not None:
-        _, alpha, _ = render_views(reference, cameras, backend=backend)
+        _, alpha, _ = render_views(reference, cameras, backend=backend, device=device)
     binary = change >= THRESHOLD
     if alpha_filter:
         binary &= alpha >= THRESHOLD

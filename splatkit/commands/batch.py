@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import textwrap
 
 from splatkit.commands.detect import add_detect_options, config_from_args
 
@@ -37,7 +38,7 @@ def add_ray_options(p: argparse.ArgumentParser) -> None:
 
 
 def ray_kwargs(args) -> dict:
-    """The keyword arguments of :func:`splatkit.batch.batch` that :func:`add_ray_options` parsed."""
+    """The keyword arguments of :func:`splatkit.batching.batch` that :func:`add_ray_options` parsed."""
     memory = None if args.memory_per_task is None else int(args.memory_per_task * 1024**3)
     return {"ray": args.ray, "cpus_per_task": args.cpus_per_task, "memory_per_task": memory,
             "retries": args.retries}
@@ -56,8 +57,8 @@ def report(results) -> int:
 
 
 def handler(args) -> int:
-    from splatkit.batch import batch
-    from splatkit.batch.tables import suite_markdown
+    from splatkit.batching import batch
+    from splatkit.batching.tables import suite_markdown
 
     result = batch(args.root, out=args.out, config=config_from_args(args), instances=args.instances,
                    progress=not args.quiet, **ray_kwargs(args))
@@ -72,10 +73,11 @@ def handler(args) -> int:
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "batch", help="detect on every instance under ROOT (or every row of a CSV) as Ray tasks; suite tables",
-        description="Run the MV-3DCD pipeline (splatkit detect) on every PASLCD-layout instance found under ROOT, "
-                    "or on every raw photo folder pair of a CSV file (columns name,ref_dir,inf_dir), each as one "
-                    "task: in this process, or as Ray tasks on this machine or a cluster, with the same results. "
-                    "Writes the suite tables (per instance, per scene, per lighting instance).",
+        description=textwrap.fill(
+            "Run the MV-3DCD pipeline (splatkit detect) on every PASLCD-layout instance found under ROOT, "
+            "or on every raw photo folder pair of a CSV file (columns name,ref_dir,inf_dir), each as one "
+            "task: in this process, or as Ray tasks on this machine or a cluster, with the same results. "
+            "Writes the suite tables (per instance, per scene, per lighting instance).", width=100),
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", help="dataset folder (searched recursively for images/ + sparse/), one instance, "
                                 "or a CSV of name,ref_dir,inf_dir")

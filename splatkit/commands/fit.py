@@ -36,17 +36,21 @@ def handler(args) -> int:
     def as_train(vs):
         return [TrainView(v.camera, torch.from_numpy(v.image()).permute(2, 0, 1).contiguous()) for v in vs]
 
+    from splatkit.train import resolve_device
+
     cfg = replace(TrainConfig(), iterations=args.iters, seed=args.seed, backend=args.backend,
-                  max_gaussians=args.max_gaussians)
+                  max_gaussians=args.max_gaussians, device=args.device)
     init = Gaussians.from_points(instance.points, instance.colors)
     train_views, held_views = as_train(train), as_train(held_out)
-    before = evaluate(init, held_views, backend=args.backend)
+    device = resolve_device(args.device)
+    before = evaluate(init.to(device), held_views, backend=args.backend)
     result = fit(init, train_views, cfg, progress=not args.quiet)
-    after = evaluate(result.gaussians, held_views, backend=args.backend)
+    after = evaluate(result.gaussians.to(device), held_views, backend=args.backend)
     out = Path(args.out)
     result.gaussians.save_ply(out / "model.ply")
     if held_out:
-        rgb, _, _ = render_views(result.gaussians, [v.camera for v in held_out], backend=args.backend)
+        rgb, _, _ = render_views(result.gaussians, [v.camera for v in held_out], backend=args.backend,
+                                 device=args.device)
         for view, image in zip(held_out, rgb):
             save_image(out / "renders" / f"{Path(view.name).stem}.png", np.concatenate([image, view.image()], 1))
     metrics = {"scene": str(args.scene), "n_train": len(train), "n_held_out": len(held_out),
@@ -73,6 +77,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-gaussians", type=int, default=200_000)
     p.add_argument("--skip-unposed", action="store_true")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--backend", default="auto", choices=["auto", "torch", "numba"])
+    p.add_argument("--backend", default="auto", choices=["auto", "torch", "numba", "gsplat"],
+                   help="rasterizer (default auto: numba on the CPU, gsplat on CUDA when installed, torch otherwise)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
+                   help="where the Gaussians and the optimiser state live (default cpu)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=handler)

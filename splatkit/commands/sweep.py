@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import textwrap
 
 from splatkit.commands.batch import add_ray_options, ray_kwargs, report
 from splatkit.commands.detect import add_detect_options, config_from_args
@@ -24,7 +25,7 @@ Flags set the base configuration every setting changes.
 
 
 def handler(args) -> int:
-    from splatkit.batch.sweeps import sweep
+    from splatkit.batching.sweeps import sweep
     from splatkit.eval import to_markdown
 
     result = sweep(args.root, args.grid, out=args.out, config=config_from_args(args), instances=args.instances,
@@ -41,9 +42,10 @@ def handler(args) -> int:
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "sweep", help="run a grid of DetectConfig settings over the instances (ablations); long table + pivot",
-        description="Run the cross product of the DetectConfig fields in a TOML grid file over every instance "
-                    "under ROOT, as batch tasks (in this process or on Ray), sharing the stage caches a setting "
-                    "does not change, and write the ablation tables.",
+        description=textwrap.fill(
+            "Run the cross product of the DetectConfig fields in a TOML grid file over every instance "
+            "under ROOT, as batch tasks (in this process or on Ray), sharing the stage caches a setting "
+            "does not change, and write the ablation tables.", width=100),
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", help="dataset folder (searched recursively), one instance, or a CSV of "
                                 "name,ref_dir,inf_dir")

@@ -25,8 +25,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "PASLCD's "
         "layout: <out>/<Scene>/Instance_k/{images,sparse/0,gt_mask,scene.json}. 'paslcd-like' writes the 10 "
         "PASLCD scene names x 2 instances (40 reference + 25 inference views; Instance_2's reference under "
-        "different lighting); 'tiny' writes one small scene for tests. Output is a deterministic function "
-        "of suite, seed and size.",
+        "different lighting; --lighting harsh adds Instance_3 under a harsh relighting); 'tiny' writes one small "
+        "scene for tests. Output is a deterministic function of suite, seed, size and lighting.",
     )
     p.add_argument(
         "--suite",
@@ -44,6 +44,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--scenes", nargs="+", default=None, metavar="NAME",
                    help="generate only these scenes (default: all; scenes do not depend on each other)")
+    p.add_argument("--lighting", choices=["mild", "harsh"], default="mild",
+                   help="mild: Instance_1 (same lighting) and Instance_2 (another lighting), as PASLCD; harsh: also "
+                        "Instance_3, Instance_1's reference capture relit so that the light's direction and colour "
+                        "and the ambient level change and cast shadows move (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=handler)
     return p
@@ -54,6 +58,6 @@ def handler(args) -> int:
 
     t0 = time.perf_counter()
     root = generate_suite(args.suite, args.out, seed=args.seed, size=args.size, scenes=args.scenes,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, lighting=args.lighting)
     print(f"wrote {args.suite} suite to {root} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -34,6 +34,7 @@ import shutil
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -112,7 +113,7 @@ def pose_to_camera(pose, *, name: str = "", intrinsics: dict | None = None) -> C
     The position is the optical centre in the world frame, the quaternion (x, y, z, w) the body
     orientation with body axes NED (x forward, y right, z down).
     """
-    k = intrinsics or INTRINSICS
+    k: dict[str, Any] = intrinsics or INTRINSICS
     t, q = np.asarray(pose[:3], float), np.asarray(pose[3:7], float)
     R_wb = quaternion_to_rotation([q[3], q[0], q[1], q[2]])
     R_wc = R_wb @ _BODY_FROM_CAM
@@ -133,7 +134,7 @@ def change_mask(path) -> np.ndarray:
 
     with Image.open(path) as im:
         rgb = np.asarray(im.convert("RGB"))
-    return rgb.any(axis=-1)
+    return cast(np.ndarray, rgb.any(axis=-1))
 
 
 class ChangeSimView(View):
@@ -158,7 +159,7 @@ def iter_sequences(root, split: str = "test") -> list[Path]:
     if (root / "rgb").is_dir():
         return [root]
     split_dir = f"Query_Seq_{split.capitalize()}"
-    found = set()
+    found: set[Path] = set()
     for pattern in (f"{split_dir}/*/*", *(f"{p}/{split_dir}/*/*" for p in _QUERY_PARENTS)):
         found.update(p for p in root.glob(pattern) if (p / "rgb").is_dir())
     if not found:
@@ -274,7 +275,7 @@ def load_changesim_instance(seq_dir, registered_dir=None, *, stride: int = 1, ma
             f"  {register_command(stage, registered)}")
     inst = load_registered_instance(registered, downscale)
     masks = {query_name(f): f.change_segmentation for f in seq.frames}
-    inference = [ChangeSimView(v.camera, v.image_path, masks.get(v.name)) for v in inst.inference]
+    inference: list[View] = [ChangeSimView(v.camera, v.image_path, masks.get(v.name)) for v in inst.inference]
     unmatched = [v.name for v in inference if v.mask_path is None]
     if unmatched:
         warnings.warn(f"{registered}: {len(unmatched)} query view(s) are not frames of {seq.name} with the given "

@@ -312,6 +312,13 @@ def _finite(values) -> bool:
     return bool(np.isfinite(np.asarray(values, dtype=np.float64)).all())
 
 
+def _norm(values) -> float:
+    """Euclidean norm without overflow (1e200 components square to inf)."""
+    v = np.abs(np.asarray(values, dtype=np.float64))
+    top = float(v.max()) if v.size else 0.0
+    return top * float(np.sqrt(((v / top) ** 2).sum())) if top > 0 else 0.0
+
+
 def _check_values(parsed: _Parsed, sparse_dir: Path, ext: str) -> None:
     for cam_id, (model, width, height, params) in parsed.cameras.items():
         where = f"{sparse_dir / ('cameras' + ext)}: camera {cam_id}"
@@ -322,9 +329,10 @@ def _check_values(parsed: _Parsed, sparse_dir: Path, ext: str) -> None:
             raise InputError(f"{where}: {model} parameters {list(params)} are not finite positive focal lengths "
                              f"and a finite principal point; {_FIX}")
     for image_id, (_, name, _, qvec, tvec) in parsed.images.items():
-        if not (_finite(qvec) and _finite(tvec)) or not np.linalg.norm(qvec) > 1e-12:
+        if not (_finite(qvec) and _finite(tvec)) or not 1e-6 < _norm(qvec) < 1e6:
             raise InputError(f"{sparse_dir / ('images' + ext)}: image {image_id} ({name!r}): the pose "
-                             f"q={list(qvec)} t={list(tvec)} is not a finite rotation and translation; {_FIX}")
+                             f"q={list(qvec)} t={list(tvec)} is not a finite rotation (quaternion of norm near 1) and "
+                             f"translation; {_FIX}")
     for point_id, (xyz, _) in parsed.points.items():
         if not _finite(xyz):
             raise InputError(f"{sparse_dir / ('points3D' + ext)}: 3D point {point_id} has non-finite coordinates "

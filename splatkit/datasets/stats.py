@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -147,7 +148,7 @@ def plot_area_histogram(stats: DatasetStats, path, bin_pct: float = 1.0) -> Path
     fig, ax = plt.subplots(figsize=(6, 3.2), dpi=150)
     ax.hist(
         [df.loc[df["environment"] == e, "changed_pct"] for e in envs],
-        bins=bins,
+        bins=bins,  # type: ignore[arg-type]  # the stub omits arrays; matplotlib takes them
         stacked=True,
         label=[e.capitalize() for e in envs],
         edgecolor="white",
@@ -249,7 +250,7 @@ def plot_examples(root, path, *, per_scene: int = 1, max_scenes: int = 6) -> Pat
         views = [v for v in inst.inference if v.mask_path is not None]
         if not views or not inst.reference:
             continue
-        fracs = [v.gt_mask().mean() for v in views]
+        fracs = [cast(np.ndarray, v.gt_mask()).mean() for v in views]  # views with a mask_path: never None
         for k in np.argsort(fracs)[::-1][
             len(views) // 3 : len(views) // 3 + per_scene
         ]:  # typical, not extreme

@@ -44,6 +44,8 @@ import numba
 import numpy as np
 import torch
 from numba import njit, prange
+from numba.extending import overload
+from numba.np import numpy_support
 
 from splatkit.raster.numba_project import project_gaussians, sh_colors
 from splatkit.raster.numba_threads import configure_numba
@@ -114,6 +116,25 @@ def _row_span(a, b, c, two_level, mx, dy, tx0, tw):
     return _span(centre - root / a - 1e-6, centre + root / a + 1e-6, tx0, tw)
 
 
+def _like(value, like):
+    """``value`` rounded to the type of the scalar ``like``: float64 -> float32 where ``like`` is float32.
+
+    In the kernels (the overload below) this is one conversion instruction, where a store into a
+    one-element array of the dtype and a load back would go through memory.
+    """
+    return type(like)(value)
+
+
+@overload(_like, jit_options=dict(cache=True))
+def _like_overload(value, like):
+    target = numpy_support.as_dtype(like).type
+
+    def impl(value, like):
+        return target(value)
+
+    return impl
+
+
 # Per-pixel stream state bits: a pixel is skipped once both of its streams have stopped.
 _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 
@@ -163,7 +184,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         x_stop = np.full(n_pix, end - start, np.int32)
         state = np.full(n_pix, np.uint8((0 if has_extra else _EXTRA_DONE) | (0 if has_main else _MAIN_DONE)))
         running = n_pix * (int(has_main) + int(has_extra))  # (pixel, stream) pairs still compositing
-        rounded = np.empty(1, consts.dtype)  # float64 -> dtype rounding, as torch.cumprod's output
+        col = np.empty(n_ch)  # the current Gaussian's values in float64, out of the pixel loop
+        x_col = np.empty(n_x)
         for k in range(start, end):
             if running == 0:
                 break
@@ -175,6 +197,10 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
             two_level, ex, ey = _footprint(a, b, c, max(o, xo), eps)
             if ex < 0.0:
                 continue
+            for ch in range(n_ch):
+                col[ch] = colors[g, ch]
+            for ch in range(n_x):
+                x_col[ch] = x_values[g, ch]
             y0, y1 = _span(my - ey, my + ey, ty0, th)
             for ly in range(y0, y1):
                 dy = pix_y[ty0 + ly] - my
@@ -193,30 +219,28 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                         al = min(alpha_max, o * falloff)
                         if al >= alpha_min:
                             t_new = trans[p] * (one - al)
-                            rounded[0] = t_new
-                            if rounded[0] < t_min:
+                            if _like(t_new, t_min) < t_min:
                                 state[p] |= _MAIN_DONE
                                 stop[p] = k - start
                                 running -= 1
                             else:
                                 w = al * trans[p]
                                 for ch in range(n_ch):
-                                    acc[p, ch] += w * colors[g, ch]
+                                    acc[p, ch] += w * col[ch]
                                 acc_w[p] += w
                                 trans[p] = t_new
                     if not state[p] & _EXTRA_DONE:
                         al = min(alpha_max, xo * falloff)
                         if al >= alpha_min:
                             t_new = x_trans[p] * (one - al)
-                            rounded[0] = t_new
-                            if rounded[0] < t_min:
+                            if _like(t_new, t_min) < t_min:
                                 state[p] |= _EXTRA_DONE
                                 x_stop[p] = k - start
                                 running -= 1
                             else:
                                 w = al * x_trans[p]
                                 for ch in range(n_x):
-                                    x_acc[p, ch] += w * x_values[g, ch]
+                                    x_acc[p, ch] += w * x_col[ch]
                                 x_acc_w[p] += w
                                 x_trans[p] = t_new
         for ly in range(th):
@@ -291,6 +315,11 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
         x_behind = np.zeros(n_pix)
         stop = np.empty(n_pix, np.int64)
         x_stop = np.zeros(n_pix, np.int64)
+        # The tile's upstream gradients as one contiguous block, and per-Gaussian colour sums kept
+        # out of the (intersections, D) buffer until the Gaussian is done.
+        g_img = np.empty((n_pix, n_ch))
+        g_x_img = np.zeros((n_pix, n_x))
+        g_col = np.empty(n_ch + n_x)
         last = 0
         for ly in range(th):
             for lx in range(tw):
@@ -298,7 +327,11 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                 trans[p] = t_end[i, j]
                 bg = 0.0
                 for ch in range(n_ch):
+                    g_img[p, ch] = grad_image[i, j, ch]
                     bg += grad_image[i, j, ch] * background[ch]
+                if has_extra:
+                    for ch in range(n_x):
+                        g_x_img[p, ch] = grad_x_image[i, j, ch]
                 behind[p] = t_end[i, j] * (bg - grad_alpha[i, j])
                 stop[p] = n_stop[i, j]
                 last = max(last, stop[p])
@@ -319,6 +352,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                 continue
             a64, b64, c64 = np.float64(a), np.float64(b), np.float64(c)
             g_mx = g_my = g_a = g_b = g_c = g_o = g_xo = 0.0
+            g_col[:] = 0.0
             y0, y1 = _span(my - ey, my + ey, ty0, th)
             for ly in range(y0, y1):
                 i = ty0 + ly
@@ -345,9 +379,10 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                             inv_keep = 1.0 / np.float64(one - al)
                             t_front = trans[p] * inv_keep
                             w = np.float64(al) * t_front
-                            g_dot_c = _dot(grad_image, i, j, colors, g)
+                            g_dot_c = 0.0
                             for ch in range(n_ch):
-                                grad_isect[k, _G_COLORS + ch] += w * grad_image[i, j, ch]
+                                g_dot_c += g_img[p, ch] * np.float64(colors[g, ch])
+                                g_col[ch] += w * g_img[p, ch]
                             g_al = t_front * g_dot_c - behind[p] * inv_keep
                             behind[p] += w * g_dot_c
                             trans[p] = t_front
@@ -361,9 +396,10 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                             inv_keep = 1.0 / np.float64(one - al)
                             t_front = x_trans[p] * inv_keep
                             w = np.float64(al) * t_front
-                            g_dot_c = _dot(grad_x_image, i, j, x_values, g)
+                            g_dot_c = 0.0
                             for ch in range(n_x):
-                                grad_isect[k, _G_COLORS + n_ch + ch] += w * grad_x_image[i, j, ch]
+                                g_dot_c += g_x_img[p, ch] * np.float64(x_values[g, ch])
+                                g_col[n_ch + ch] += w * g_x_img[p, ch]
                             g_al = t_front * g_dot_c - x_behind[p] * inv_keep
                             x_behind[p] += w * g_dot_c
                             x_trans[p] = t_front
@@ -386,6 +422,8 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
             grad_isect[k, _G_C] += g_c
             grad_isect[k, _G_O] += g_o
             grad_isect[k, _G_XO] += g_xo
+            for d in range(n_ch + n_x):
+                grad_isect[k, _G_COLORS + d] += g_col[d]
 
 
 @njit(**_JIT)

@@ -8,6 +8,7 @@ import os
 import shutil
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -294,9 +295,11 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
     if mapper in ("auto", "global"):
         models["global"] = _map_global(db, images, work, ref, seed=seed, progress=progress)
     usable = {k: r for k, r in models.items() if r is not None and r.num_reg_images() >= 2}
-    summary = {k: None if r is None else {"registered": r.num_reg_images(),
-                                          "reprojection_error_px": round(float(r.compute_mean_reprojection_error()), 4)}
-               for k, r in models.items()}
+    summary: dict[str, Any] = {
+        k: None if r is None else {"registered": r.num_reg_images(),
+                                   "reprojection_error_px": round(float(r.compute_mean_reprojection_error()), 4)}
+        for k, r in models.items()
+    }
     if not usable:
         inliers = _verified_inliers(db)
         pairs = sorted(

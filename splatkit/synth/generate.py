@@ -2,12 +2,17 @@
 
 For each scene: one inference capture of the post-change scene (shared by both instances, as in
 PASLCD) and, per instance, an independent reference capture of the pre-change scene; Instance_1's
-reference has the inference lighting, Instance_2's a different one. Every folder is written to a
-temporary name and renamed when complete.
+reference has the inference lighting, Instance_2's a different one. With ``lighting="harsh"`` a third
+instance, Instance_3, re-photographs Instance_1's reference capture (same cameras, same 3D points)
+under a harsh relighting (:func:`~splatkit.synth.scene.harsh_lighting`: the dominant light's
+direction and colour and the ambient level all change, so cast shadows move), so Instance_3 against
+Instance_1 measures the lighting alone. Every folder is written to a temporary name and renamed when
+complete.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 import tempfile
@@ -23,7 +28,7 @@ from ..datasets.colmap import write_text_model
 from ..datasets.images import save_image, save_mask, to_uint8
 from .capture import Trajectory
 from .render import Tracer, render_ids, render_image
-from .scene import PASLCD_SCENES, Scene, build_scene, random_lighting
+from .scene import PASLCD_SCENES, Lighting, Scene, build_scene, harsh_lighting, lighting_difference, random_lighting
 
 FORMAT_VERSION = 1
 
@@ -58,6 +63,10 @@ SUITES = {
 #: Inference views are drawn until their changed fraction lies in this range (annotators of
 #: PASLCD picked views where the changes are visible).
 CHANGED_FRACTION_RANGE = (0.0015, 0.2)
+#: ``lighting`` choices of :func:`generate_suite`: the instances each one writes.
+LIGHTING_INSTANCES = {"mild": ("Instance_1", "Instance_2"), "harsh": ("Instance_1", "Instance_2", "Instance_3")}
+#: What each instance's reference lighting is, against the inference capture's (``scene.json``).
+LIGHTING_CHANGE = {"Instance_1": "none", "Instance_2": "mild", "Instance_3": "harsh"}
 
 
 def change_mask(pre: Tracer, post: Tracer, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -162,8 +171,13 @@ def rebuild_scene(instance_dir, config: SuiteConfig | None = None) -> tuple[Scen
     return scene, meta
 
 
-def generate_scene(name: str, out, config: SuiteConfig, *, seed: int = 0, size=None, bar=None) -> list[Path]:
-    """Generate all instances of one scene into ``out/<name>/Instance_k``; returns their paths."""
+def generate_scene(name: str, out, config: SuiteConfig, *, seed: int = 0, size=None, bar=None,
+                   lighting: str = "mild") -> list[Path]:
+    """Generate all instances of one scene into ``out/<name>/Instance_k``; returns their paths.
+
+    ``lighting="harsh"`` adds Instance_3 (see the module docstring). Instances 1 and 2 do not depend
+    on it: their random draws come first and Instance_3 draws from its own generator.
+    """
     size = tuple(size or config.size)
     scene, rng = _scene_and_rng(name, config, seed)
     pre, post = Tracer(scene.pre, scene.sky), Tracer(scene.post, scene.sky)
@@ -180,46 +194,58 @@ def generate_scene(name: str, out, config: SuiteConfig, *, seed: int = 0, size=N
             cam.name: round(float((m & (np.isin(a, uids) | np.isin(b, uids))).mean()), 6)
             for cam, m, a, b, _ in inference
         }
+    common = {"scene": scene, "pre": pre, "inference": inference, "inf_images": inf_images, "changes": changes,
+              "light_inf": light_inf, "seed": seed, "size": size, "config": config, "bar": bar}
     paths = []
+    first_capture: tuple[list[Camera], np.random.Generator] | None = None
     for k in range(1, config.instances + 1):
         light_ref = light_inf if k == 1 else random_lighting(rng, scene)
         ref_cams = Trajectory(scene, rng, size).path(config.n_reference, pre, "ref")
-        renders = []
-        for cam in ref_cams:
-            renders.append(render_image(pre, light_ref, cam))
-            bar and bar.update(1)
-        ref_images = [to_uint8(r.image) for r in renders]
-        points, colors = _sample_points(renders, ref_cams, ref_images, rng, config.n_points)
-        meta = {
-            "generator": "splatkit.synth",
-            "format_version": FORMAT_VERSION,
-            "seed": seed,
-            "size": list(size),
-            "scene": name,
-            "instance": f"Instance_{k}",
-            "environment": scene.environment,
-            "capture": scene.capture,
-            "same_lighting": k == 1,
-            "lighting": {"reference": light_ref.to_json(), "inference": light_inf.to_json()},
-            "n_objects_pre": len(scene.pre),
-            "n_objects_post": len(scene.post),
-            "changes": changes,
-            "views": {cam.name: round(frac, 6) for cam, *_, frac in inference},
-        }
-        folder = Path(out) / name / f"Instance_{k}"
-        _write_instance(
-            folder,
-            ref_cams,
-            ref_images,
-            inference,
-            inf_images,
-            points,
-            colors,
-            _observations(pre, ref_cams, points),
-            meta,
-        )
-        paths.append(folder)
+        if k == 1:  # Instance_3 samples the same surface points: its point draw must see this state
+            first_capture = (ref_cams, copy.deepcopy(rng))
+        paths.append(_reference_instance(Path(out), f"Instance_{k}", ref_cams, light_ref, rng, **common))
+    if lighting == "harsh" and first_capture is not None:
+        own = np.random.default_rng([seed, zlib.crc32(name.encode()), 3])
+        light_ref = harsh_lighting(own, scene, light_inf)
+        ref_cams, point_rng = first_capture
+        paths.append(_reference_instance(Path(out), "Instance_3", ref_cams, light_ref, point_rng, **common))
     return paths
+
+
+def _reference_instance(out: Path, instance: str, ref_cams: list[Camera], light_ref: Lighting,
+                        rng: np.random.Generator, *, scene: Scene, pre: Tracer, inference, inf_images, changes,
+                        light_inf: Lighting, seed: int, size, config: SuiteConfig, bar) -> Path:
+    """Render the reference capture ``ref_cams`` under ``light_ref`` and write ``out/<scene>/<instance>``."""
+    renders = []
+    for cam in ref_cams:
+        renders.append(render_image(pre, light_ref, cam))
+        bar and bar.update(1)
+    ref_images = [to_uint8(r.image) for r in renders]
+    points, colors = _sample_points(renders, ref_cams, ref_images, rng, config.n_points)
+    angle, temperature, ambient = lighting_difference(light_inf, light_ref, scene.target)
+    meta = {
+        "generator": "splatkit.synth",
+        "format_version": FORMAT_VERSION,
+        "seed": seed,
+        "size": list(size),
+        "scene": scene.name,
+        "instance": instance,
+        "environment": scene.environment,
+        "capture": scene.capture,
+        "same_lighting": instance == "Instance_1",
+        "lighting_change": LIGHTING_CHANGE.get(instance, "mild"),
+        "lighting": {"reference": light_ref.to_json(), "inference": light_inf.to_json()},
+        "lighting_difference": {"dominant_angle_deg": round(angle, 2), "temperature": round(temperature, 4),
+                                "ambient_ratio": round(ambient, 4)},
+        "n_objects_pre": len(scene.pre),
+        "n_objects_post": len(scene.post),
+        "changes": changes,
+        "views": {cam.name: round(frac, 6) for cam, *_, frac in inference},
+    }
+    folder = out / scene.name / instance
+    _write_instance(folder, ref_cams, ref_images, inference, inf_images, points, colors,
+                    _observations(pre, ref_cams, points), meta)
+    return folder
 
 
 def _write_instance(
@@ -252,6 +278,7 @@ def generate_suite(
     size: tuple[int, int] | None = None,
     scenes: list[str] | None = None,
     progress: bool = True,
+    lighting: str = "mild",
 ) -> Path:
     """Generate a synthetic suite in PASLCD layout.
 
@@ -271,6 +298,10 @@ def generate_suite(
         Generate only these scenes of the suite (each scene is independent of the others).
     progress : bool
         Show a tqdm bar over rendered images.
+    lighting : {"mild", "harsh"}
+        ``mild``: Instance_1 (the inference lighting) and Instance_2 (another random lighting), as
+        PASLCD. ``harsh`` also writes Instance_3: Instance_1's reference capture under a harsh
+        relighting (:data:`LIGHTING_INSTANCES`).
 
     Returns
     -------
@@ -280,6 +311,8 @@ def generate_suite(
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
     config = SUITES[suite]
+    if lighting not in LIGHTING_INSTANCES:
+        raise ValueError(f"unknown lighting {lighting!r}; choose one of {', '.join(LIGHTING_INSTANCES)}")
     if size is not None and (len(size) != 2 or min(size) < 8):
         raise ValueError(f"image size must be (width, height) with both >= 8, got {size}")
     unknown = sorted(set(scenes or ()) - set(config.scenes))
@@ -289,9 +322,10 @@ def generate_suite(
     chosen = [name for name in config.scenes if not scenes or name in scenes]
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    total = len(chosen) * (config.n_inference + config.instances * config.n_reference)
+    n_instances = config.instances + (lighting == "harsh")
+    total = len(chosen) * (config.n_inference + n_instances * config.n_reference)
     with tqdm(total=total, desc=f"synth {suite}", unit="img", disable=not progress) as bar:
         for name in chosen:
             bar.set_postfix_str(name)
-            generate_scene(name, root, config, seed=seed, size=size, bar=bar)
+            generate_scene(name, root, config, seed=seed, size=size, bar=bar, lighting=lighting)
     return root

@@ -501,3 +501,89 @@ def random_lighting(rng: np.random.Generator, scene: Scene) -> Lighting:
         d = -np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         lights.append(Light("directional", d, tint * rng.uniform(0.4, 0.9)))
     return Lighting(np.array([0.3, 0.3, 0.32]) * rng.uniform(0.6, 1.0), tuple(lights))
+
+
+#: Least change between a reference and an inference lighting of the harsh instance: angle (degrees)
+#: between the dominant lights' directions, colour-temperature difference, ambient level ratio.
+HARSH_MIN_ANGLE_DEG = 40.0
+HARSH_MIN_TEMPERATURE = 0.25
+HARSH_MIN_AMBIENT_RATIO = 1.5
+
+
+def light_temperature(lighting: Lighting) -> float:
+    """Colour temperature of the dominant light, ``(r - b) / (r + b)`` of its colour (> 0 warm)."""
+    color = dominant_light(lighting).color
+    return float((color[0] - color[2]) / max(color[0] + color[2], 1e-9))
+
+
+def dominant_light(lighting: Lighting, at: np.ndarray | None = None) -> Light:
+    """The light with the largest irradiance at ``at`` (a point light's falls off as 1 / d², min 0.25 m²)."""
+    point = np.zeros(3) if at is None else np.asarray(at, float)
+
+    def strength(light: Light) -> float:
+        if light.kind == "directional":
+            return float(light.color.sum())
+        return float(light.color.sum() / max(np.sum((light.vector - point) ** 2), 0.25))
+
+    return max(lighting.lights, key=strength)
+
+
+def light_direction(light: Light, at: np.ndarray) -> np.ndarray:
+    """(3,) unit direction the light travels when it reaches the point ``at``."""
+    d = light.vector if light.kind == "directional" else np.asarray(at, float) - light.vector
+    return d / np.linalg.norm(d)
+
+
+def lighting_difference(a: Lighting, b: Lighting, at: np.ndarray) -> tuple[float, float, float]:
+    """How far two lightings are apart at the point ``at``.
+
+    Returns
+    -------
+    angle : float
+        Degrees between the directions of the dominant lights (cast shadows move by this much).
+    temperature : float
+        Absolute difference of :func:`light_temperature`.
+    ambient_ratio : float
+        Ratio of the brighter to the darker mean ambient level, >= 1.
+    """
+    da, db = light_direction(dominant_light(a, at), at), light_direction(dominant_light(b, at), at)
+    angle = float(np.degrees(np.arccos(np.clip(da @ db, -1.0, 1.0))))
+    levels = sorted([float(a.ambient.mean()), float(b.ambient.mean())])
+    return angle, abs(light_temperature(a) - light_temperature(b)), levels[1] / max(levels[0], 1e-9)
+
+
+def _rescaled_ambient(rng: np.random.Generator, base: Lighting) -> np.ndarray:
+    """``base``'s ambient made 1.6-2.2x darker or brighter (brighter only when it stays below 0.9)."""
+    factor = rng.uniform(1.6, 2.2)
+    brighter = rng.random() < 0.5 and base.ambient.max() * factor < 0.9
+    return base.ambient * factor if brighter else base.ambient / factor
+
+
+def harsh_lighting(rng: np.random.Generator, scene: Scene, base: Lighting, tries: int = 500) -> Lighting:
+    """A lighting that differs strongly from ``base``: light direction, light colour and ambient level.
+
+    A fresh :func:`random_lighting` is drawn until its dominant light's direction at the scene's
+    target is at least :data:`HARSH_MIN_ANGLE_DEG` from ``base``'s (cast shadows move) and its colour
+    temperature at least :data:`HARSH_MIN_TEMPERATURE` apart; its ambient is ``base``'s scaled by
+    1.6-2.2 (up or down), so every surface's shading changes too.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    scene : Scene
+    base : Lighting
+        The lighting to differ from (the inference capture's).
+    tries : int
+        Draws before giving up.
+
+    Raises
+    ------
+    RuntimeError
+        No draw met the bounds within ``tries`` (does not happen for the suite's scenes).
+    """
+    for _ in range(tries):
+        candidate = random_lighting(rng, scene)
+        angle, temperature, _ = lighting_difference(base, candidate, scene.target)
+        if angle >= HARSH_MIN_ANGLE_DEG and temperature >= HARSH_MIN_TEMPERATURE:
+            return Lighting(_rescaled_ambient(rng, base), candidate.lights)
+    raise RuntimeError(f"{scene.name}: no harsh relighting found in {tries} draws")

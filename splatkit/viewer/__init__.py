@@ -23,9 +23,9 @@ def view(run_or_result, port: int = 8080, block: bool = True, *, host: str = "12
 
     Parameters
     ----------
-    run_or_result : path or object with ``run_dir``
-        A run folder written by ``splatkit detect`` / ``splatkit demo``, or a
-        :class:`splatkit.notebook.Run`.
+    run_or_result : path, detect result or notebook Run
+        A run folder written by ``splatkit detect`` / ``splatkit demo``, the result of
+        :func:`splatkit.detect`, or a :class:`splatkit.notebook.Run` (see :func:`load_run`).
     port : int
         Port to listen on (the next free one when it is taken; the URL printed says which).
     block : bool

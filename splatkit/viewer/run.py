@@ -69,14 +69,29 @@ class ViewerRun:
 
 
 def resolve_run_dir(run_or_result) -> Path:
-    """The run folder of a path or of an object with a ``run_dir`` attribute (``splatkit.notebook.Run``)."""
+    """The run folder of a path or of an object with a ``run_dir`` attribute (``splatkit.detect``'s result)."""
     if isinstance(run_or_result, (str, os.PathLike)):
         return Path(run_or_result)
     run_dir = getattr(run_or_result, "run_dir", None)
     if run_dir is None:
-        raise InputError(f"view: expected a run folder (written by `splatkit detect`) or an object with a run_dir, "
+        raise InputError(f"view: expected a run folder (written by `splatkit detect`) or a detect result, "
                          f"got {type(run_or_result).__name__}")
     return Path(run_dir)
+
+
+def _from_memory(run_or_result) -> ViewerRun | None:
+    """A ViewerRun of an in-memory result (``splatkit.detect``'s, or a notebook ``Run``), None for anything else."""
+    result = getattr(run_or_result, "result", run_or_result)
+    instance = getattr(run_or_result, "instance", None)
+    change_model = getattr(result, "g_final", None)
+    if not isinstance(instance, Instance) or not isinstance(change_model, Gaussians):
+        return None
+    reference_model = getattr(result, "g_ref", None)
+    root = Path(getattr(run_or_result, "run_dir", "."))
+    scene_json = instance.root / "scene.json"
+    return ViewerRun(root, change_model.detach(), reference_model, instance,
+                     scene_frame(instance.cameras, change_model.means.detach().numpy()),
+                     scene_json if scene_json.is_file() else None)
 
 
 def is_run_dir(path: str | os.PathLike) -> bool:
@@ -140,8 +155,10 @@ def load_run(run_or_result) -> ViewerRun:
 
     Parameters
     ----------
-    run_or_result : path or object with ``run_dir``
-        A folder written by ``splatkit detect`` (or ``splatkit demo``).
+    run_or_result : path, detect result or notebook Run
+        A folder written by ``splatkit detect`` (or ``splatkit demo``); or an in-memory result with
+        ``g_final``, ``g_ref`` and ``instance`` (:func:`splatkit.detect`'s, or a
+        :class:`splatkit.notebook.Run`), used as it is.
 
     Raises
     ------
@@ -150,6 +167,10 @@ def load_run(run_or_result) -> ViewerRun:
     InputError
         ``metrics.json`` is unreadable, or ``change_3dgs.ply`` has no change channels.
     """
+    if not isinstance(run_or_result, (str, os.PathLike)):
+        in_memory = _from_memory(run_or_result)
+        if in_memory is not None:
+            return in_memory
     root = resolve_run_dir(run_or_result)
     metrics = _read_metrics(root)
     instance_dir = _instance_dir(root, metrics)

@@ -84,12 +84,12 @@ class ChangeViewer:
     # ------------------------------------------------------------------ scene
     def _add_scene(self) -> None:
         scene, frame = self.server.scene, self.run.frame
-        scene.set_up_direction(tuple(float(v) for v in frame.up))
+        scene.set_up_direction(np.asarray(frame.up, np.float64))
         start = self.run.template
         eye = frame.center + START_PULL_BACK * (start.center - frame.center) + START_RAISE * frame.radius * frame.up
-        self.server.initial_camera.position = tuple(float(v) for v in eye)
-        self.server.initial_camera.look_at = tuple(frame.center)
-        self.server.initial_camera.up = tuple(frame.up)
+        self.server.initial_camera.position = np.asarray(eye, np.float64)
+        self.server.initial_camera.look_at = np.asarray(frame.center, np.float64)
+        self.server.initial_camera.up = np.asarray(frame.up, np.float64)
         self.server.initial_camera.fov = _fov_y(start)
         b = self._base
         self.change_splats = scene.add_gaussian_splats("/models/change", b.centers, b.covariances, b.rgbs,
@@ -108,10 +108,10 @@ class ChangeViewer:
 
     def _add_box(self, group: str, index: int, center, rotation, extent, colour, text: str) -> list:
         scene = self.server.scene
-        box = scene.add_box(f"/{group}/{index}", color=colour, dimensions=tuple(float(e) for e in extent), wireframe=True,
-                            wxyz=_wxyz(np.asarray(rotation)), position=tuple(float(c) for c in center))
-        top = np.asarray(center) + 0.5 * float(np.max(extent)) * self.run.frame.up
-        label = scene.add_label(f"/{group}_labels/{index}", text, position=tuple(float(c) for c in top))
+        box = scene.add_box(f"/{group}/{index}", color=colour, dimensions=np.asarray(extent, np.float64),
+                            wireframe=True, wxyz=_wxyz(np.asarray(rotation)), position=np.asarray(center, np.float64))
+        top = np.asarray(center, np.float64) + 0.5 * float(np.max(extent)) * self.run.frame.up
+        label = scene.add_label(f"/{group}_labels/{index}", text, position=top)
         return [box, label]
 
     def _add_instances(self) -> None:
@@ -138,9 +138,13 @@ class ChangeViewer:
         cam = view.camera
         handle = self.server.scene.add_camera_frustum(
             f"/cameras/{kind}/{Path(cam.name).stem}", fov=_fov_y(cam), aspect=cam.width / cam.height,
-            scale=FRUSTUM_SCALE * self.run.frame.radius, thickness=1.5, thickness_units="screen", color=FRUSTUM_COLOURS[kind],
-            image=thumbnail(view.image()), wxyz=_wxyz(cam.R.T), position=tuple(cam.center))
-        handle.on_click(lambda _event, view=view: self.show_camera(view))
+            scale=FRUSTUM_SCALE * self.run.frame.radius, thickness=1.5, thickness_units="screen",
+            color=FRUSTUM_COLOURS[kind], image=thumbnail(view.image()), wxyz=_wxyz(cam.R.T), position=cam.center)
+
+        def clicked(_event) -> None:
+            self.show_camera(view)
+
+        handle.on_click(clicked)
         return handle
 
     # ------------------------------------------------------------------ GUI
@@ -182,7 +186,8 @@ class ChangeViewer:
             self.mode = mode
             self.change_splats.set_gaussians(self._base.centers, self._base.covariances, rgbs, opacities)
         if self.mode_input.value != MODES[mode]:
-            self.mode_input.value = MODES[mode]
+            # viser's value setter is declared in a way mypy cannot see (an asymmetric property)
+            self.mode_input.value = MODES[mode]  # type: ignore[misc]
 
     def set_model(self, model: str) -> None:
         """Show Change-3DGS_inf (``"change"``) or 3DGS_ref (``"reference"``)."""
@@ -226,7 +231,7 @@ class ChangeViewer:
         for checkbox, value in ((self.show_instances, instances), (self.show_true, true_boxes),
                                 (self.show_cameras, cameras)):
             if value is not None:
-                checkbox.value = bool(value)
+                checkbox.value = bool(value)  # type: ignore[misc]  # viser's setter, invisible to mypy
         _set_visible(self._instance_nodes, self.show_instances.value)
         _set_visible(self._true_nodes, self.show_true.value)
         _set_visible(self._camera_nodes, self.show_cameras.value)

@@ -99,7 +99,7 @@ def path_frames(change_model: Gaussians, cameras: list[Camera], reference: Gauss
         yield compose_frame(render_change_view(change_model, camera, reference, backend=backend), cmap)
 
 
-def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike, *, fps: int = DEFAULT_FPS,
+def write_video(frames: Iterable[np.ndarray], path: str | os.PathLike | None, *, fps: int = DEFAULT_FPS,
                 frames_dir: str | os.PathLike | None = None) -> int:
     """Write frames as an H.264 MP4 (and, with ``frames_dir``, as ``frame_0000.png`` ...).
 
@@ -152,7 +152,7 @@ def read_video(path: str | os.PathLike) -> np.ndarray:
 
     reader = imageio.get_reader(str(path), format="FFMPEG")
     try:
-        return np.stack([np.asarray(frame) for frame in reader])
+        return np.stack([np.asarray(frame) for frame in reader.iter_data()])
     finally:
         reader.close()
 

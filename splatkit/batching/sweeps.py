@@ -25,9 +25,9 @@ from typing import Any
 
 import pandas as pd
 
-from splatkit.batch.ray_runner import run_tasks
-from splatkit.batch.tables import METRICS, split_name
-from splatkit.batch.tasks import Task, TaskResult, find_instances
+from splatkit.batching.ray_runner import run_tasks
+from splatkit.batching.tables import METRICS, split_name
+from splatkit.batching.tasks import Task, TaskResult, find_instances
 from splatkit.change.config import DetectConfig
 from splatkit.errors import ConfigError, InputError, MissingInputError
 
@@ -168,7 +168,7 @@ def sweep(root: str | os.PathLike, grid: dict[str, list] | str | os.PathLike, *,
     Parameters
     ----------
     root : str or Path
-        As for :func:`splatkit.batch.batch`.
+        As for :func:`splatkit.batching.batch`.
     grid : dict or path
         DetectConfig field -> list of values, or a TOML file of them.
     out : str or Path
@@ -176,7 +176,7 @@ def sweep(root: str | os.PathLike, grid: dict[str, list] | str | os.PathLike, *,
     config : DetectConfig, optional
         The base every setting changes.
     instances, ray, cpus_per_task, memory_per_task, retries, progress
-        As for :func:`splatkit.batch.batch`.
+        As for :func:`splatkit.batching.batch`.
     """
     base = config or DetectConfig()
     grid = check_grid(grid) if isinstance(grid, dict) else read_grid(grid)

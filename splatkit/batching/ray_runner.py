@@ -3,7 +3,7 @@
 ``ray`` selects where: ``"none"`` (sequential, in-process), ``"local"`` (a Ray instance on this machine),
 ``"auto"`` (the cluster at ``RAY_ADDRESS`` or one already running here, else local; sequential when
 Ray is not installed) or a cluster address (``HOST:6379``, ``ray://HOST:10001``). Both paths call the
-same :func:`splatkit.batch.tasks.execute` with the same thread counts, so they give the same results.
+same :func:`splatkit.batching.tasks.execute` with the same thread counts, so they give the same results.
 
 Retries are the driver's, not Ray's (tasks are submitted with ``max_retries=0``): the attempts are then
 numbered the same in both modes, and an error in the user's input (a ``SplatkitError``) is reported at
@@ -19,8 +19,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from splatkit.batch.progress import BatchProgress
-from splatkit.batch.tasks import FAULT_ENV, Task, TaskResult, execute, finished_summary
+from splatkit.batching.progress import BatchProgress
+from splatkit.batching.tasks import FAULT_ENV, Task, TaskResult, execute, finished_summary
 from splatkit.errors import ConfigError
 
 #: Base memory of one detect run (torch, numba, the feature extractor), bytes.
@@ -205,7 +205,7 @@ def run_tasks(tasks: list[Task], *, ray: str = "auto", cpus_per_task: int | None
     retries : int
         Further attempts of a task that failed (an exception other than bad input, a crashed worker).
     progress : bool
-        Print the live view (:class:`~splatkit.batch.progress.BatchProgress`).
+        Print the live view (:class:`~splatkit.batching.progress.BatchProgress`).
     """
     names = [t.name for t in tasks]
     if len(set(names)) != len(names):

@@ -5,8 +5,8 @@ task on this machine or a cluster (``ray="local"``, ``"auto"``, an address), wit
 Re-running the same call resumes: finished runs are read from their folders, interrupted ones resume
 from their last finished stage.
 
->>> import splatkit.batch
->>> result = splatkit.batch.batch("datasets/synth-paslcd", out="runs/suite", ray="local")  # doctest: +SKIP
+>>> import splatkit.batching
+>>> result = splatkit.batching.batch("datasets/synth-paslcd", out="runs/suite", ray="local")  # doctest: +SKIP
 >>> result.table                                   # the paper's Table 3 layout  # doctest: +SKIP
 """
 
@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 
 import pandas as pd
 
-from splatkit.batch.ray_runner import run_tasks
-from splatkit.batch.tables import lighting_loss, paper_table, suite_table, write_suite_tables
-from splatkit.batch.tasks import Task, TaskResult, make_tasks
+from splatkit.batching.ray_runner import run_tasks
+from splatkit.batching.tables import lighting_loss, paper_table, suite_table, write_suite_tables
+from splatkit.batching.tasks import Task, TaskResult, make_tasks
 from splatkit.change.config import DetectConfig
 from splatkit.errors import ConfigError
 
@@ -87,7 +87,7 @@ def batch(root: str | os.PathLike, *, out: str | os.PathLike, config: DetectConf
     ----------
     root : str or Path
         A folder searched recursively for PASLCD instances, one instance, or a CSV ``name,ref_dir,inf_dir``
-        of raw photo folder pairs (:func:`splatkit.batch.tasks.find_instances`).
+        of raw photo folder pairs (:func:`splatkit.batching.tasks.find_instances`).
     out : str or Path
         Runs go to ``out/<name>`` (each with ``batch.log``), tables to ``out/suite.*``.
     config : DetectConfig, optional
@@ -97,7 +97,7 @@ def batch(root: str | os.PathLike, *, out: str | os.PathLike, config: DetectConf
     ray : str
         ``"none"`` (sequential, in-process), ``"local"``, ``"auto"`` or a Ray cluster address.
     cpus_per_task, memory_per_task : int, optional
-        Resources each task declares (:func:`splatkit.batch.ray_runner.run_tasks`).
+        Resources each task declares (:func:`splatkit.batching.ray_runner.run_tasks`).
     retries : int
         Further attempts of a failed task.
     progress : bool
@@ -128,8 +128,8 @@ def batch(root: str | os.PathLike, *, out: str | os.PathLike, config: DetectConf
 
 
 def sweep(*args, **kwargs):
-    """Run a grid of settings over the instances (:func:`splatkit.batch.sweeps.sweep`)."""
-    from splatkit.batch.sweeps import sweep as run_sweep
+    """Run a grid of settings over the instances (:func:`splatkit.batching.sweeps.sweep`)."""
+    from splatkit.batching.sweeps import sweep as run_sweep
 
     return run_sweep(*args, **kwargs)
 

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from splatkit.batch.tasks import Task, TaskResult
+from splatkit.batching.tasks import Task, TaskResult
 
 #: The pipeline's cached stages in order (``render`` and the outputs follow the last).
 STAGES = ("reference", "candidates", "change", "augment")

@@ -1,0 +1,252 @@
+"""Relight a 3DGS model to another capture's lighting before the candidate masks compare it.
+
+MV-3DCD compares a render of 3DGS_ref, which carries the reference capture's lighting, with the
+inference photos. A lighting change (light direction, light colour, ambient level) then moves cast
+shadows and changes the shading of every surface, and the same difference appears in every
+inference view: the multi-view vote keeps it. Relighting fits the model's colours to the inference
+photos with its geometry frozen, so the comparison sees the lighting of the photos and what is
+left is change.
+
+Modes (:data:`RELIGHT_MODES`):
+
+- ``"none"``: the paper (no relighting).
+- ``"affine"``: one affine colour transform per image, ``A_b · rgb + t_b`` (3x3 + 3), fitted to
+  each photo: the light's colour and the ambient level, not moved shadows.
+- ``"gain"``: one grey shading gain per Gaussian, ``c_i -> g_i · c_i``, shared by every view, plus
+  the per-image affine. A moved shadow or changed shading is a per-surface brightness factor that
+  every view agrees on; a recolour (another hue) cannot be made by a grey gain, and an added or
+  removed object asks the surface behind it for different gains in different views.
+- ``"sh"``: a free colour offset per Gaussian (its degree-0 SH coefficient) plus the per-image
+  affine: fits shading in any colour, and therefore also absorbs recolours and decals.
+
+The fit uses a Cauchy loss on the per-pixel colour residual, whose influence falls off for large
+residuals, so that the pixels of a real change (large and inconsistent across views) pull the
+shared parameters less than the many pixels of the lighting change.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+import torch
+
+from splatkit.cameras import Camera
+from splatkit.gaussians import SH_C0, Gaussians
+from splatkit.raster import rasterize
+
+RelightMode = Literal["none", "affine", "gain", "sh"]
+#: The modes of :func:`relight_renders` (see the module docstring).
+RELIGHT_MODES: tuple[str, ...] = ("none", "affine", "gain", "sh")
+
+
+@dataclass(frozen=True)
+class RelightConfig:
+    """Settings of the relighting fit.
+
+    Attributes
+    ----------
+    mode : {"none", "affine", "gain", "sh"}
+        What is fitted (module docstring).
+    iterations : int
+        Optimiser steps, one image each (>= 1).
+    lr_gain : float
+        Adam learning rate of the per-Gaussian log-gains (``"gain"``) or colour offsets (``"sh"``,
+        in colour units).
+    lr_affine : float
+        Adam learning rate of the per-image affine transforms.
+    scale : float
+        Residual scale of the Cauchy loss ``log(1 + (r / scale)²)`` (colour units in [0, 1]).
+    max_log_gain : float
+        Bound on ``|log g_i|``: a gain between 1/e² and e² at the default 2 (shadows darken a surface
+        by a factor of a few, not by orders of magnitude).
+    seed : int
+        Seed of the view order.
+    """
+
+    mode: RelightMode = "gain"
+    iterations: int = 400
+    lr_gain: float = 0.05
+    lr_affine: float = 5e-3
+    scale: float = 0.1
+    max_log_gain: float = 2.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.mode not in RELIGHT_MODES:
+            raise ValueError(f"relight mode must be one of {', '.join(RELIGHT_MODES)}; got {self.mode!r}")
+        if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
+            raise ValueError(f"relight iterations must be an integer >= 1; got {self.iterations!r}")
+        for name in ("lr_gain", "lr_affine", "scale", "max_log_gain"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"relight {name} must be a positive number; got {value!r}")
+
+
+@dataclass
+class Relit:
+    """The result of :func:`relight`.
+
+    Attributes
+    ----------
+    gaussians : Gaussians
+        The relit model (geometry, opacities and change channels unchanged; detached).
+    affine : (B, 3, 4) float32 tensor
+        Per-image ``[A | t]``: a relit pixel is ``A · rgb + t``.
+    losses : list of float
+        Loss every 10 steps.
+    """
+
+    gaussians: Gaussians
+    affine: torch.Tensor
+    losses: list[float]
+
+
+def scaled_colors(g: Gaussians, log_gain: torch.Tensor) -> Gaussians:
+    """``g`` with every colour multiplied by ``exp(log_gain)`` per Gaussian, in every view direction.
+
+    A colour is ``SH · Y + 0.5``; ``k · colour`` is the colour of the coefficients
+    ``k · dc + (k - 1) · 0.5 / C0`` (degree 0, ``Y_0 = C0``) and ``k · rest``.
+
+    Parameters
+    ----------
+    g : Gaussians
+    log_gain : (N,) tensor
+        Natural log of the gain.
+    """
+    k = log_gain.exp()[:, None]
+    dc = k * g.sh_dc + (k - 1) * (0.5 / SH_C0)
+    return replace(g, sh_dc=dc, sh_rest=g.sh_rest * k[:, None])
+
+
+def offset_colors(g: Gaussians, offset: torch.Tensor) -> Gaussians:
+    """``g`` with ``offset`` (N, 3) added to every colour (its degree-0 coefficient moves by ``offset / C0``)."""
+    return replace(g, sh_dc=g.sh_dc + offset / SH_C0)
+
+
+def apply_affine(rgb: torch.Tensor, affine: torch.Tensor) -> torch.Tensor:
+    """``A · rgb + t`` of a (3, H, W) image with ``affine = [A | t]`` (3, 4)."""
+    return torch.einsum("ij,jhw->ihw", affine[:, :3], rgb) + affine[:, 3, None, None]
+
+
+def cauchy_loss(pred: torch.Tensor, target: torch.Tensor, scale: float) -> torch.Tensor:
+    """Mean over pixels of ``log(1 + (r / scale)²)``, ``r`` the mean absolute channel residual of (3, H, W) images."""
+    r = (pred - target).abs().mean(dim=0)
+    return torch.log1p((r / scale) ** 2).mean()
+
+
+def _model(base: Gaussians, params: torch.Tensor | None, config: RelightConfig) -> Gaussians:
+    """The relit model of the current parameters (``base`` when the mode fits no per-Gaussian colour)."""
+    if params is None:
+        return base
+    if config.mode == "gain":
+        return scaled_colors(base, params.clamp(-config.max_log_gain, config.max_log_gain))
+    return offset_colors(base, params)
+
+
+def relight(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, config: RelightConfig, *,
+            backend: str = "auto", progress: bool = False) -> Relit:
+    """Fit ``g``'s colours (and a per-image colour transform) to ``images`` with its geometry frozen.
+
+    Parameters
+    ----------
+    g : Gaussians
+        The model to relight (3DGS_ref, or Change-3DGS_inf before augmentation); not modified.
+    cameras : sequence of Camera
+        The photos' cameras, in ``g``'s frame.
+    images : (B, H, W, 3) float32
+        The photos in [0, 1], RGB, each at its camera's size.
+    config : RelightConfig
+        ``mode="none"`` returns ``g`` and identity transforms without fitting.
+    backend : str
+        Rasterizer (see :func:`splatkit.raster.rasterize`); it runs on ``g``'s device.
+    progress : bool
+        Show a tqdm bar.
+
+    Returns
+    -------
+    Relit
+    """
+    device = g.device
+    base = g.detach()
+    affine = torch.eye(3, 4, device=device).repeat(len(cameras), 1, 1)
+    if config.mode == "none":
+        return Relit(base, affine, [])
+    targets = [torch.from_numpy(np.ascontiguousarray(im, dtype=np.float32)).permute(2, 0, 1).to(device)
+               for im in images]
+    affine.requires_grad_(True)
+    groups = [{"params": [affine], "lr": config.lr_affine}]
+    params = None
+    if config.mode in ("gain", "sh"):
+        params = torch.zeros((len(base),) if config.mode == "gain" else (len(base), 3), device=device,
+                             requires_grad=True)
+        groups.append({"params": [params], "lr": config.lr_gain})
+    adam = torch.optim.Adam(groups, eps=1e-15)
+    rng = np.random.default_rng(config.seed)
+    order: list[int] = []
+    losses = []
+    from tqdm.auto import tqdm
+
+    for step in tqdm(range(config.iterations), desc="relight", disable=not progress, leave=False):
+        if not order:
+            order = list(rng.permutation(len(cameras)))
+        b = order.pop()
+        out = rasterize(_model(base, params, config), cameras[b], backend=backend, check_finite=False)
+        assert out.rgb is not None  # rendered with rgb=True
+        loss = cauchy_loss(apply_affine(out.rgb, affine[b]), targets[b], config.scale)
+        loss.backward()
+        adam.step()
+        adam.zero_grad(set_to_none=True)
+        if step % 10 == 0:
+            losses.append(float(loss.detach()))
+    with torch.no_grad():
+        relit = _model(base, params, config).detach()
+    return Relit(relit, affine.detach(), losses)
+
+
+@torch.no_grad()
+def render_relit(relit: Relit, cameras: Sequence[Camera], *, backend: str = "auto") -> np.ndarray:
+    """(B, H, W, 3) float32 renders of the relit model with each image's colour transform, clipped to [0, 1]."""
+    out = []
+    for b, cam in enumerate(cameras):
+        rgb = rasterize(relit.gaussians, cam, backend=backend).rgb
+        assert rgb is not None  # rendered with rgb=True
+        out.append(apply_affine(rgb, relit.affine[b]).clamp(0, 1).permute(1, 2, 0).cpu().numpy())
+    return np.stack(out).astype(np.float32)
+
+
+def relight_renders(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, mode: str, *, seed: int = 0,
+                    backend: str = "auto", progress: bool = False) -> np.ndarray:
+    """Renders of ``g`` at ``cameras`` relit to the lighting of ``images`` (the stage-2 / stage-4 entry point).
+
+    Parameters
+    ----------
+    g : Gaussians
+        3DGS_ref (stage 2, against the inference photos) or Change-3DGS_inf (stage 4, against the
+        reference photos).
+    cameras : sequence of Camera
+    images : (B, H, W, 3) float32
+        The photos the renders are compared with, in [0, 1].
+    mode : {"none", "affine", "gain", "sh"}
+        :data:`RELIGHT_MODES`; ``"none"`` renders ``g`` as it is.
+    seed : int
+        Seed of the fit's view order.
+    backend : str
+        Rasterizer.
+    progress : bool
+        Show a tqdm bar.
+
+    Returns
+    -------
+    (B, H, W, 3) float32
+        Relit renders in [0, 1].
+    """
+    relit = relight(g, cameras, images, RelightConfig(mode=mode, seed=seed), backend=backend,  # type: ignore[arg-type]
+                    progress=progress)
+    return render_relit(relit, cameras, backend=backend)
+
+
+__all__ = ["RELIGHT_MODES", "RelightConfig", "Relit", "relight", "render_relit", "relight_renders", "scaled_colors",
+           "offset_colors", "apply_affine", "cauchy_loss"]

@@ -1,0 +1,136 @@
+"""Relighting a 3DGS model to another capture's lighting (splatkit.relight)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from splatkit.cameras import Camera
+from splatkit.gaussians import Gaussians
+from splatkit.raster import rasterize
+from splatkit.relight import (
+    RelightConfig,
+    apply_affine,
+    offset_colors,
+    relight,
+    relight_renders,
+    render_relit,
+    scaled_colors,
+)
+
+SIZE = 32
+
+
+def _plane(colors: np.ndarray) -> Gaussians:
+    """Opaque flat Gaussians on a 16x16 grid of the z = 0 plane, one colour each (N, 3)."""
+    xs = np.linspace(-1, 1, 16)
+    points = np.array([(x, y, 0.0) for y in xs for x in xs])
+    g = Gaussians.from_points(points, colors, sh_degree=1, opacity=0.99)
+    log_scales = torch.log(torch.tensor([0.09, 0.09, 0.01])).expand(len(points), 3).clone()
+    return Gaussians(g.means, log_scales, g.quats, g.opacity_logits, g.sh_dc, g.sh_rest)
+
+
+def _cameras() -> list[Camera]:
+    eyes = [(0.4 * np.cos(a), 0.4 * np.sin(a), 2.2) for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+    return [Camera.look_at(e, (0, 0, 0), up=(0, 1, 0), width=SIZE, height=SIZE, fov_x_deg=50) for e in eyes]
+
+
+def _render(g: Gaussians, cameras: list[Camera]) -> np.ndarray:
+    return np.stack([rasterize(g, c, backend="torch").rgb.permute(1, 2, 0).numpy() for c in cameras])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A grey-brown plane, its cameras, and which Gaussians a 'shadow' and a 'recolour' touch."""
+    n = 256
+    colors = np.tile([0.6, 0.5, 0.4], (n, 1))
+    xy = _plane(colors).means.numpy()[:, :2]
+    shadow = xy[:, 0] < -0.2  # a band of the plane: darker under the other lighting
+    recolor = (np.abs(xy[:, 0] - 0.55) < 0.2) & (np.abs(xy[:, 1]) < 0.3)  # a patch that changes hue
+    return colors, shadow, recolor, _cameras()
+
+
+def _photos(colors, shadow, recolor, cameras) -> np.ndarray:
+    """The 'inference photos': the shadow at 0.4x, a blue recolour, all under a warmer light."""
+    lit = colors.copy()
+    lit[shadow] *= 0.4
+    lit[recolor] = [0.2, 0.3, 0.7]
+    photos = _render(_plane(lit), cameras)
+    return np.clip(photos * np.array([1.1, 1.0, 0.85]), 0, 1).astype(np.float32)
+
+
+def test_scaled_colors_multiplies_every_view_colour():
+    g = _plane(np.tile([0.6, 0.5, 0.4], (256, 1)))
+    g.sh_rest.normal_(0, 0.05)  # view-dependent colour: the gain must scale it too
+    cams = _cameras()[:2]
+    gain = torch.full((len(g),), np.log(0.5))
+    for cam in cams:
+        ref = rasterize(g, cam, backend="torch").rgb
+        half = rasterize(scaled_colors(g, gain), cam, backend="torch").rgb
+        assert torch.allclose(half, 0.5 * ref, atol=1e-5)
+
+
+def test_offset_colors_and_affine():
+    g = _plane(np.tile([0.5, 0.5, 0.5], (256, 1)))
+    cam = _cameras()[0]
+    ref = rasterize(g, cam, backend="torch")
+    shifted = rasterize(offset_colors(g, torch.tensor([[0.1, -0.1, 0.0]]).expand(len(g), 3)), cam, backend="torch")
+    inside = ref.alpha > 0.99
+    assert torch.allclose((shifted.rgb - ref.rgb)[:, inside].mean(1), torch.tensor([0.1, -0.1, 0.0]), atol=1e-3)
+    affine = torch.tensor([[2.0, 0, 0, 0.1], [0, 1, 0, 0], [0, 0, 0.5, -0.1]])
+    out = apply_affine(ref.rgb, affine)
+    assert torch.allclose(out[0], 2 * ref.rgb[0] + 0.1) and torch.allclose(out[2], 0.5 * ref.rgb[2] - 0.1)
+
+
+def _region_error(renders, photos, cameras, region_colors) -> float:
+    """Mean absolute error over the pixels that ``region_colors`` (a plane marking the region in red) covers."""
+    marks = _render(_plane(region_colors), cameras)[..., 0] > 0.5
+    return float(np.abs(renders - photos).mean(-1)[marks].mean())
+
+
+def test_gain_fits_the_shadow_but_not_the_recolour(scene):
+    colors, shadow, recolor, cams = scene
+    photos = _photos(colors, shadow, recolor, cams)
+    g = _plane(colors)
+    mark = lambda m: np.where(m[:, None], [1.0, 0, 0], [0.0, 0, 0])  # noqa: E731
+    before = _render(g, cams)
+    after = relight_renders(g, cams, photos, "gain", backend="torch")
+    shadow_before = _region_error(before, photos, cams, mark(shadow & ~recolor))
+    shadow_after = _region_error(after, photos, cams, mark(shadow & ~recolor))
+    recolor_after = _region_error(after, photos, cams, mark(recolor))
+    assert shadow_after < 0.3 * shadow_before  # the moved shadow and the light's colour are explained ...
+    assert recolor_after > 0.1  # ... a change of hue is not: it stays for the candidate masks to find
+
+
+def test_sh_mode_absorbs_the_recolour(scene):
+    # The free colour offset explains the hue change too: why "gain" is the robust option.
+    colors, shadow, recolor, cams = scene
+    photos = _photos(colors, shadow, recolor, cams)
+    mark = np.where(recolor[:, None], [1.0, 0, 0], [0.0, 0, 0])
+    after = relight_renders(_plane(colors), cams, photos, "sh", backend="torch")
+    assert _region_error(after, photos, cams, mark) < 0.06
+
+
+def test_none_mode_is_the_plain_render(scene):
+    colors, _, _, cams = scene
+    g = _plane(colors)
+    relit = relight(g, cams, _render(g, cams), RelightConfig(mode="none"), backend="torch")
+    assert relit.losses == [] and torch.equal(relit.affine, torch.eye(3, 4).repeat(len(cams), 1, 1))
+    np.testing.assert_allclose(render_relit(relit, cams, backend="torch"), np.clip(_render(g, cams), 0, 1), atol=1e-6)
+
+
+def test_geometry_and_change_channels_stay_frozen(scene):
+    colors, shadow, recolor, cams = scene
+    g = _plane(colors).with_change(0, value=0.5, opacity=0.1)
+    relit = relight(g, cams, _photos(colors, shadow, recolor, cams), RelightConfig(iterations=20), backend="torch")
+    for name in ("means", "log_scales", "quats", "opacity_logits", "change", "change_opacity_logits"):
+        assert torch.equal(getattr(relit.gaussians, name), getattr(g, name)), name
+    assert not torch.equal(relit.gaussians.sh_dc, g.sh_dc)
+
+
+@pytest.mark.parametrize("kwargs", [{"mode": "bilateral"}, {"iterations": 0}, {"scale": 0.0},
+                                    {"lr_gain": float("nan")}])
+def test_config_rejects_bad_values(kwargs):
+    with pytest.raises(ValueError):
+        RelightConfig(**kwargs)

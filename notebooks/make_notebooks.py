@@ -70,7 +70,7 @@ viewer = splatkit.view(run, block=False)  # serves while the kernel runs; viewer
 
 notebook("01_paslcd_main_table", "PASLCD main table", "Table 3 and the supplementary per-instance tables", [
     ("code", """runs, long = nb.run_suite(s)
-from splatkit.bench.suite import paper_table
+from splatkit.batching.tables import paper_table
 display(paper_table(long))"""),
     ("md", "Paper vs ours, per scene averaged over both instances (Table 3), for the methods splatkit computes:"),
     ("code", """MAP = {"Feature Diff": "Feature Diff", paper.OURS: "Ours"}
@@ -176,7 +176,7 @@ nb.save_figure(fig, s)"""),
 ])
 
 notebook("06_lighting_robustness", "Robustness to different lighting", "the supplementary lighting table", [
-    ("code", """from splatkit.bench.suite import lighting_loss
+    ("code", """from splatkit.batching.tables import lighting_loss
 
 runs, long = nb.run_suite(s)
 loss = lighting_loss(long).replace({"method": {paper.OURS: "Ours"}})

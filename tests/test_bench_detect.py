@@ -27,6 +27,8 @@ def test_json_has_the_measurements_and_provenance(bench):
     assert data["settings"]["iterations"] == {"reference": 30, "change": 20, "augment": 10}
     assert {"git_commit", "git_dirty", "versions", "machine", "config"} <= data["provenance"].keys()
     assert data["provenance"]["config"]["ref_iterations"] == 30
+    prov = data["provenance"]
+    assert (data["git_commit"], data["git_dirty"]) == (prov["git_commit"], prov["git_dirty"])
     (row,) = data["results"]
     assert row["instance"] == "Tiny/Instance_1"
     assert row["device"] == "cpu" and row["backend"] == "numba"

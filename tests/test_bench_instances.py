@@ -114,6 +114,22 @@ def test_markdown_starts_with_the_command(result):
     assert "## Totals" in md and "Scene/Instance_2" in md
 
 
+def test_json_carries_the_parameters_and_provenance(result):
+    doc = result[0]
+    assert doc["params"] == {"iou": 0.25, "threshold": 0.5, "min_change_opacity": 0.1, "eps_factor": 5.0,
+                             "min_points": 10, "visible_fraction": 0.005}
+    assert {"git_commit", "git_dirty"} <= doc.keys() and doc["provenance"]["config"] == doc["params"]
+
+
+def test_library_call_takes_typed_parameters(roots, tmp_path):
+    runs, suite = roots
+    doc = bi.bench_instances(runs, suite, bi.InstanceScoring(iou=0.99), out=tmp_path / "x.json",
+                             instances="Scene/Instance_2")
+    assert [r["run"] for r in doc["runs"]] == ["Scene/Instance_2"] and doc["runs"][0]["matched"] == 0
+    assert doc["command"] is None and (tmp_path / "x.md").read_text().startswith("# 3D change-instance")
+    assert json.loads((tmp_path / "x.json").read_text())["params"]["iou"] == 0.99
+
+
 def test_figure_is_the_first_view_of_instance_1(result):
     doc, _, fig, _ = result
     assert doc["figure"]["rows"] == [{"scene": "Scene", "view": "test_000",

@@ -21,6 +21,7 @@ from splatkit.bench.sfm_detect import (
     relative_pct,
 )
 from splatkit.cli import build_parser, main
+from splatkit.commands.detect import config_from_args
 from splatkit.datasets.colmap import read_model, write_text_model
 from splatkit.datasets.images import load_mask
 from splatkit.datasets.paslcd import load_instance
@@ -32,6 +33,11 @@ DETECT = ["--ref-iters", "30", "--change-iters", "20", "--aug-iters", "10", "--m
           "--downscale", "2", "--quiet"]
 FINAL = "Change-3DGS +aug +alpha"
 NAME = "Tiny/Instance_1"
+
+
+def _config(argv):
+    """The DetectConfig that ``splatkit ARGV`` (a ``bench sfm`` command line) hands the benchmark."""
+    return config_from_args(build_parser().parse_args(argv))
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +76,12 @@ def test_cli_reports_both_runs_per_method(bench):
     assert md.splitlines()[:3] == ["```", command, "```"]
     assert "same inference views" in md and "Average" in md
     doc = json.loads((out / "sfm_detect.json").read_text())
+    registration = json.loads((out / "sfm.json").read_text())
+    for record in (doc, registration):  # provenance at the top of both
+        assert {"git_commit", "git_dirty"} <= record.keys()
+        assert record["git_commit"] == record["provenance"]["git_commit"]
+    assert doc["provenance"]["config"]["ref_iterations"] == 30
+    assert [r["instance"] for r in registration["instances"]] == [NAME]
     row = doc["instances"][0]
     assert row["instance"] == NAME and row["n_inference"] == 6
     assert row["inference"]["rotation_deg_median"] < 1.0  # a real registration, not a broken one
@@ -101,7 +113,7 @@ def test_registered_images_line_up_with_their_gt_masks(bench, suite, tmp_path):
         check_masks_align(load_instance(copy), truth)
     # In the benchmark that is a failed instance, found before any run starts.
     row = {"instance": NAME, "truth_dir": str(suite / NAME), "instance_dir": str(copy)}
-    det = detect_pair(row, build_parser().parse_args(["bench", "sfm", "--detect", *DETECT]), tmp_path / "t",
+    det = detect_pair(row, _config(["bench", "sfm", "--detect", *DETECT]), tmp_path / "t",
                       tmp_path / "s")
     assert "255x143, the original is 256x144" in det["error"] and not (tmp_path / "t").exists()
 
@@ -111,10 +123,10 @@ def test_both_runs_are_scored_on_the_views_sfm_registered(bench, suite, tmp_path
     sfm_dir = tmp_path / "Tiny" / "Instance_1"
     shutil.copytree(out / NAME, sfm_dir)
     dropped = _drop_inference_view(sfm_dir)
-    args = build_parser().parse_args(["bench", "sfm", "--detect", *DETECT])
+    config = _config(["bench", "sfm", "--detect", *DETECT])
     row = {"instance": NAME, "truth_dir": str(suite / NAME), "instance_dir": str(sfm_dir)}
     true_run = out / "true_runs" / NAME  # made by the fixture with the same options: every stage cached
-    det = detect_pair(row, args, true_run, tmp_path / "sfm_run")
+    det = detect_pair(row, config, true_run, tmp_path / "sfm_run")
     assert "error" not in det
     n_all = json.loads((true_run / "metrics.json").read_text())["n_inference"]
     assert len(det["views"]) == n_all - 1 and dropped.rsplit(".", 1)[0] not in det["views"]
@@ -171,24 +183,24 @@ def test_true_runs_with_other_settings_are_not_overwritten(tiny_suite, tmp_path)
     (tmp_path / "metrics.json").write_text(json.dumps({"config": {"ref_iterations": 1500, "seed": 0,
                                                                   "change_target": "binary", "hull_seeds": True,
                                                                   "init_points": "interpolated"}}))
-    check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]), instance)
+    check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "1500"]), instance)
     with pytest.raises(ValueError, match="ref_iterations 1500 there, 30 now"):
-        check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "30"]), instance)
+        check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "30"]), instance)
 
 
 def test_runs_from_before_an_option_count_with_the_behaviour_they_had(tiny_suite, tmp_path):
     instance = tiny_suite / NAME
     (tmp_path / "metrics.json").write_text(json.dumps({"config": {"ref_iterations": 1500}}))
     with pytest.raises(ValueError, match="change_target 'continuous' there, 'binary' now"):
-        check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500"]), instance)
+        check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "1500"]), instance)
     old_settings = ["--change-target", "continuous", "--no-hull-seeds", "--init-points", "sparse"]
-    check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500", *old_settings]),
+    check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "1500", *old_settings]),
                    instance)
     with pytest.raises(ValueError, match="init_points 'sparse' there, 'interpolated' now"):
-        check_reusable(tmp_path, build_parser().parse_args(["bench", "sfm", "--ref-iters", "1500", *old_settings[:3]]),
+        check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "1500", *old_settings[:3]]),
                        instance)
     with pytest.raises(ValueError, match="hull_seeds False there, True now"):
-        check_reusable(tmp_path, build_parser().parse_args(
+        check_reusable(tmp_path, _config(
             ["bench", "sfm", "--ref-iters", "1500", "--change-target", "continuous"]), instance)
 
 
@@ -202,16 +214,16 @@ def test_auto_settings_are_compared_as_the_run_decided_them(tiny_suite, tmp_path
     recorded = json.loads((run / "metrics.json").read_text())["config"]
     assert recorded["init_points"] == "sparse" and recorded["max_gaussians"] != "auto"
     same = ["bench", "sfm", "--ref-iters", "2", "--change-iters", "2", "--aug-iters", "1"]
-    check_reusable(run, build_parser().parse_args([*same, "--init-points", "auto"]), instance)
-    check_reusable(run, build_parser().parse_args([*same, "--init-points", "sparse"]), instance)
+    check_reusable(run, _config([*same, "--init-points", "auto"]), instance)
+    check_reusable(run, _config([*same, "--init-points", "sparse"]), instance)
     with pytest.raises(ValueError, match="init_points 'sparse' there, 'interpolated' now"):
-        check_reusable(run, build_parser().parse_args([*same, "--init-points", "interpolated"]), instance)
+        check_reusable(run, _config([*same, "--init-points", "interpolated"]), instance)
 
 
 def _bench_again(suite, out, *extra) -> tuple[int, dict]:
     argv = ["bench", "sfm", "--suite", str(suite), "--out", str(out), "--threads", "2", "--reuse-registrations", *extra]
     rc = main(argv)
-    return rc, json.loads((out / "sfm.json").read_text())[0]
+    return rc, json.loads((out / "sfm.json").read_text())["instances"][0]
 
 
 def test_reuse_keeps_a_registration_made_with_the_same_settings(bench, suite, tmp_path):
@@ -221,7 +233,7 @@ def test_reuse_keeps_a_registration_made_with_the_same_settings(bench, suite, tm
     rc, row = _bench_again(suite, out)
     assert rc == 0 and row["reused"] is True
     assert (out / NAME / "registration.json").stat().st_mtime_ns == stamp
-    first = json.loads((bench[0] / "sfm.json").read_text())[0]
+    first = json.loads((bench[0] / "sfm.json").read_text())["instances"][0]
     assert row["reference"] == pytest.approx(first["reference"])  # same poses, same errors
     rc, row = _bench_again(suite, out, "--mapper", "global")
     assert rc == 1 and "registered with other settings (mapper 'incremental' there, 'global' now)" in row["error"]

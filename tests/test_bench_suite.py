@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from splatkit.bench.suite import lighting_loss, paper_table, suite_table
+from splatkit.batching.tables import lighting_loss, paper_table, suite_table
 
 
 def summary(scene, instance, fd, ours):

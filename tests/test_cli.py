@@ -6,12 +6,13 @@ import pytest
 
 from splatkit.cli import build_parser, main
 
-COMMANDS = ["bench", "demo", "detect", "eval", "export", "fit", "register", "render", "stats", "synth"]
+COMMANDS = ["batch", "bench", "demo", "detect", "eval", "export", "fit", "register", "render", "stats", "sweep",
+            "synth", "view"]
 
 
 def test_every_command_is_registered_with_help(capsys):
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    assert set(COMMANDS) <= set(sub.choices)
+    assert sorted(sub.choices) == COMMANDS
     for name in COMMANDS:
         with pytest.raises(SystemExit) as exit_info:
             main([name, "--help"])

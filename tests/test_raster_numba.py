@@ -333,3 +333,26 @@ def test_extra_stream_alone_equals_the_full_render(backend):
             torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-12, msg=name)
     with pytest.raises(ValueError, match="rgb=False"):
         rasterize(g, cam, backend=backend, rgb=False)
+
+
+def test_change_only_backward_skips_geometry_with_equal_gradients():
+    """Only the change channels train (the fine-tune): the backward leaves out the geometry gradient,
+    and the change gradients equal those of a backward that computes everything, bit for bit."""
+    g, cam = scene(n=300, seed=41, dtype=torch.float64)
+    results = []
+    for change_only in (False, True):
+        g2 = g.detach()
+        for name, t in g2.tensors().items():
+            t.requires_grad_(not change_only or name.startswith("change"))
+        out = rasterize(g2, cam, extra={"change": change_stream(g2, cam)}, backend="numba", rgb=False)
+        assert out.means2d.requires_grad is not change_only
+        gen = torch.Generator().manual_seed(4)
+        loss = sum((t * torch.randn(t.shape, generator=gen, dtype=t.dtype)).sum()
+                   for t in (out.extra["change"], out.extra_alpha["change"]))
+        loss.backward()
+        results.append({k: t.grad for k, t in g2.tensors().items()})
+    full, alone = results
+    for name in ("change", "change_opacity_logits"):
+        assert float(full[name].abs().max()) > 0, name
+        assert torch.equal(alone[name], full[name]), name
+    assert all(alone[name] is None for name in ("means", "log_scales", "quats", "opacity_logits"))

@@ -9,17 +9,11 @@ from splatkit.errors import ConfigError
 from splatkit.viewer import load_run
 from splatkit.viewer.video import PANEL_GAP, ChangeView, compose_frame, read_video, render_run_video, write_video
 
-#: Small detect settings: enough for a change model with changed Gaussians, quick on 2 cores.
-SMALL_RUN = ["--ref-iters", "120", "--change-iters", "60", "--no-aug", "--quiet"]
-
 
 @pytest.fixture(scope="module")
-def small_run(tiny_suite, tmp_path_factory):
-    """A finished detect run of the tiny instance, made once per session (test_viewer.py reuses the folder)."""
-    run = tmp_path_factory.getbasetemp() / "viewer_small_run"
-    if not (run / "metrics.json").is_file():
-        assert main(["detect", str(tiny_suite / "Tiny" / "Instance_1"), "--out", str(run), *SMALL_RUN]) == 0
-    return run
+def small_run(tiny_run):
+    """The session's shared finished run of the tiny instance (tests/conftest.py)."""
+    return tiny_run.run_dir
 
 
 def panels(frame: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,6 +1,7 @@
 """The viewer: reading a run folder, display colours, the server's actions, and a headless-Chromium test."""
 
 import json
+import os
 import shutil
 import socket
 import time
@@ -17,22 +18,19 @@ from splatkit.viewer.paths import load_path
 from splatkit.viewer.run import run_downscale
 from splatkit.viewer.splats import HIGHLIGHT_RGB, mode_colours
 
-#: Small detect settings (as tests/test_video.py, which shares the folder within a session).
-SMALL_RUN = ["--ref-iters", "120", "--change-iters", "60", "--no-aug", "--quiet"]
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
 VIEWPORT = {"width": 800, "height": 450}
+#: The docs' screenshot, rewritten by the browser test only when SPLATKIT_UPDATE_FIGURES=1 (a test run leaves the
+#: checkout clean).
 SCREENSHOT = Path(__file__).resolve().parents[1] / "figures" / "11_viewer_screenshot.png"
 
 
 @pytest.fixture(scope="module")
-def small_run(tiny_suite, tmp_path_factory):
-    """A finished detect run of the tiny instance, made once per session (test_video.py reuses the folder)."""
-    run = tmp_path_factory.getbasetemp() / "viewer_small_run"
-    if not (run / "metrics.json").is_file():
-        assert main(["detect", str(tiny_suite / "Tiny" / "Instance_1"), "--out", str(run), *SMALL_RUN]) == 0
-    return run
+def small_run(tiny_run):
+    """The session's shared finished run of the tiny instance (tests/conftest.py)."""
+    return tiny_run.run_dir
 
 
 def free_port() -> int:
@@ -215,7 +213,7 @@ def _warm(shot: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.browser
-def test_browser_shows_the_splats_and_the_change(viewer):
+def test_browser_shows_the_splats_and_the_change(viewer, tmp_path):
     playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
     with playwright_api.sync_playwright() as p:
         browser = _launch_chromium(p)
@@ -237,8 +235,9 @@ def test_browser_shows_the_splats_and_the_change(viewer):
             viewer.set_mode("rgb")
             rgb = _wait_for(page, lambda shot: _not_blank(shot) and _magenta(shot).mean() < 0.2 * where.mean(),
                             "the RGB splats")
-            SCREENSHOT.parent.mkdir(exist_ok=True)
-            page.screenshot(path=str(SCREENSHOT))  # with the GUI and labels, for docs/VIEWER.md
+            shot = SCREENSHOT if os.environ.get("SPLATKIT_UPDATE_FIGURES") == "1" else tmp_path / "viewer.png"
+            page.screenshot(path=str(shot))  # with the GUI and labels, for docs/VIEWER.md
+            assert shot.stat().st_size > 10_000
         finally:
             browser.close()
     assert _not_blank(rgb), "the canvas is blank"

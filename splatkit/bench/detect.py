@@ -35,32 +35,11 @@ import pandas as pd
 
 from splatkit.change import DetectConfig
 
-DESCRIPTION = "the paper-length detect run per instance in a fresh process: wall time, stages, ms/step, peak RSS"
-#: ``splatkit bench`` adds the DetectConfig flags (--ref-iters, --device, --backend, ...) as ``args.detect_config``.
-DETECT_OPTIONS = True
-
 DEFAULT_INSTANCES = ("datasets/synth-paslcd/Cantina/Instance_1", "datasets/synth-paslcd/Pots/Instance_1")
 #: Training stages and the DetectConfig field holding their iteration count.
 STEP_STAGES = {"reference": "ref_iterations", "change": "change_iterations", "augment": "aug_iterations"}
 #: The authors' MV-3DCD runtime per PASLCD instance on a GPU (O-SCD project page, offline comparison).
 AUTHORS_SECONDS = 479
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--instances", nargs="+", default=list(DEFAULT_INSTANCES),
-                        help="instance folders (default: %(default)s)")
-    parser.add_argument("--out", default="runs/bench_detect",
-                        help="run folders go to OUT/<Scene>_<Instance>, replaced on every run (default: %(default)s)")
-    parser.add_argument("--json", default="benchmarks/results/detect/detect.json",
-                        help="result JSON; the markdown table goes next to it (default: %(default)s)")
-
-
-def run(args) -> int:
-    config = getattr(args, "detect_config", None) or DetectConfig()
-    table = bench_detect(args.instances, args.out, config, json_path=args.json)
-    print(markdown_table(table))
-    print(f"wrote {args.json} and {Path(args.json).with_suffix('.md')}")
-    return 0
 
 
 def bench_detect(instances: Sequence[str | os.PathLike], out: str | os.PathLike, config: DetectConfig, *,
@@ -189,7 +168,8 @@ def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConf
     settings = {"iterations": iterations,
                 "device": config.device, "backend": config.backend, "downscale": config.downscale,
                 "authors_seconds_per_instance": AUTHORS_SECONDS}
-    write_json_atomic(path, {"benchmark": "detect", "settings": settings, "results": rows, "provenance": prov})
+    write_json_atomic(path, {"benchmark": "detect", "settings": settings, "results": rows, "provenance": prov,
+                             "git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"]})
     load = ", ".join(f"{r['instance']}: {_fmt(r['load_1min'][0])} / {_fmt(r['load_1min'][1])}" for r in rows)
     commit = prov.get("git_commit") or "unknown"
     lines = [

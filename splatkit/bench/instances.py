@@ -24,12 +24,12 @@ from __future__ import annotations
 import fnmatch
 import json
 import math
-import shlex
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-DESCRIPTION = "3D change-instance precision / recall of the runs under a root vs the synthetic true boxes"
+from splatkit.change_instances import EPS_SPACING_FACTOR
 
 #: A true change is "visible" when it covers more than this fraction of one inference view (0.5 %:
 #: 162 pixels at 240x135, about 40 at the suite runs' 120x68).
@@ -40,49 +40,34 @@ FIGURE_INSTANCE = "Instance_1"
 FIGURE_SCALE = 2
 
 
-# --------------------------------------------------------------------------- arguments
-def add_arguments(p) -> None:
-    """Register the command-line options of ``splatkit bench instances`` on parser ``p``."""
-    from splatkit.change_instances import EPS_SPACING_FACTOR
+# --------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class InstanceScoring:
+    """How the changed Gaussians of a run are clustered into instances and matched to the true boxes.
 
-    p.add_argument("runs_root", metavar="RUNS_ROOT", help="runs: RUNS_ROOT/<Scene>/<Instance>/change_3dgs.ply")
-    p.add_argument("--suite", required=True,
-                   help="the synthetic suite the runs were made on: SUITE/<Scene>/<Instance>/scene.json")
-    p.add_argument("--out", default="benchmarks/results/instances", help="output stem (.json, .md)")
-    p.add_argument("--iou", type=float, default=0.25, help="3D IoU at which a box matches (default: %(default)s)")
-    p.add_argument("--threshold", type=float, default=0.5,
-                   help="change value at which a Gaussian counts as changed (default: %(default)s)")
-    p.add_argument("--min-change-opacity", type=float, default=0.1,
-                   help="minimum change opacity of a changed Gaussian (default: %(default)s)")
-    p.add_argument("--eps-factor", type=float, default=EPS_SPACING_FACTOR,
-                   help="DBSCAN radius as a multiple of the median nearest-neighbour spacing of the changed "
-                   "Gaussians of each run (default: %(default)s, the export default)")
-    p.add_argument("--min-points", type=int, default=10, help="DBSCAN minimum cluster size (default: %(default)s)")
-    p.add_argument("--visible-fraction", type=float, default=VISIBLE_FRACTION,
-                   help="a true change is visible when it covers more than this fraction of at least one "
-                   "inference view (default: %(default)s)")
-    p.add_argument("--instances", default="*",
-                   help="comma-separated globs on '<Scene>/<Instance>' of the runs to score (default: all)")
-    p.add_argument("--exclude", default=None,
-                   help="comma-separated globs on '<Scene>/<Instance>' of runs to leave out")
-    p.add_argument("--figure", default=None, metavar="PNG",
-                   help="also write the qualitative figure (one grid row per scene's Instance_1) here")
-    p.add_argument("--figure-view", default=None, metavar="STEM",
-                   help="inference view shown in the figure (default: the first grid image by name)")
+    Attributes
+    ----------
+    iou : float
+        3D IoU at which a predicted box matches a true one.
+    threshold : float
+        Change value at which a Gaussian counts as changed.
+    min_change_opacity : float
+        Minimum change opacity of a changed Gaussian.
+    eps_factor : float
+        DBSCAN radius as a multiple of the median nearest-neighbour spacing of the changed Gaussians of
+        each run (default: the export's).
+    min_points : int
+        DBSCAN minimum cluster size.
+    visible_fraction : float
+        A true change is visible when it covers more than this fraction of at least one inference view.
+    """
 
-
-def command_line(args) -> str:
-    """The ``splatkit bench instances`` command that reproduces ``args``, every option spelled out."""
-    parts = ["splatkit", "bench", "instances", str(args.runs_root), "--suite", str(args.suite),
-             "--out", str(args.out), "--iou", str(args.iou), "--threshold", str(args.threshold),
-             "--min-change-opacity", str(args.min_change_opacity), "--eps-factor", str(args.eps_factor),
-             "--min-points", str(args.min_points), "--visible-fraction", str(args.visible_fraction)]
-    for flag, value in (("--instances", args.instances if args.instances != "*" else None),
-                        ("--exclude", args.exclude), ("--figure", args.figure),
-                        ("--figure-view", args.figure_view)):
-        if value is not None:
-            parts += [flag, str(value)]
-    return shlex.join(parts)
+    iou: float = 0.25
+    threshold: float = 0.5
+    min_change_opacity: float = 0.1
+    eps_factor: float = EPS_SPACING_FACTOR
+    min_points: int = 10
+    visible_fraction: float = VISIBLE_FRACTION
 
 
 # --------------------------------------------------------------------------- inputs
@@ -241,14 +226,16 @@ def score_instances(instances, boxes: list[dict], *, iou: float = 0.25, visible_
             "mean_iou": float(np.mean(ious)) if ious else math.nan, "match_ious": ious, "truth": truth}
 
 
-def score_run(name: str, run_dir, scene_json, args) -> dict:
+def score_run(name: str, run_dir, scene_json, params: InstanceScoring = InstanceScoring()) -> dict:
     """One row of the table: :func:`score_instances` of the run's model plus its name and clustering."""
     from splatkit.gaussians import Gaussians
 
     g = Gaussians.load_ply(Path(run_dir) / "change_3dgs.ply")
-    instances, eps, n_changed = cluster_run(g, threshold=args.threshold, min_change_opacity=args.min_change_opacity,
-                                            eps_factor=args.eps_factor, min_points=args.min_points)
-    scores = score_instances(instances, truth_boxes(scene_json), iou=args.iou, visible_fraction=args.visible_fraction)
+    instances, eps, n_changed = cluster_run(g, threshold=params.threshold,
+                                            min_change_opacity=params.min_change_opacity,
+                                            eps_factor=params.eps_factor, min_points=params.min_points)
+    scores = score_instances(instances, truth_boxes(scene_json), iou=params.iou,
+                             visible_fraction=params.visible_fraction)
     scene, instance = name.split("/")
     return {"run": name, "scene": scene, "instance": instance, "n_gaussians": len(g), "n_changed": n_changed,
             "eps": eps, **scores}
@@ -415,7 +402,8 @@ def markdown(result: dict) -> str:
     from splatkit.eval import to_markdown
 
     p = result["params"]
-    lines = [f"Command: `{result['command']}`", "", "# 3D change-instance localisation", "",
+    lines = [*([f"Command: `{result['command']}`", ""] if result.get("command") else []),
+             "# 3D change-instance localisation", "",
              f"DBSCAN of the Gaussians with change >= {p['threshold']} and change opacity >= "
              f"{p['min_change_opacity']} (radius {p['eps_factor']} x the median nearest-neighbour spacing of "
              f"each run's changed Gaussians, min {p['min_points']} points); oriented boxes matched one to one to "
@@ -431,34 +419,66 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _output_stem(out) -> Path:
+def output_stem(out) -> Path:
+    """The stem of the ``.json`` / ``.md`` outputs: ``out`` without a ``.json`` / ``.md`` suffix."""
     out = Path(out)
     return out.with_suffix("") if out.suffix.lower() in (".json", ".md") else out
 
 
-def run(args) -> int:
-    """Score every selected run, write ``OUT.json`` / ``OUT.md`` (and the figure); returns 0."""
+def bench_instances(runs_root, suite, params: InstanceScoring = InstanceScoring(), *,
+                    out="benchmarks/results/instances", instances: str = "*", exclude: str | None = None,
+                    figure=None, figure_view: str | None = None, command: str | None = None,
+                    progress: bool = False) -> dict:
+    """Score every selected run of ``runs_root`` against its synthetic truth; write ``OUT.json`` and ``OUT.md``.
+
+    Parameters
+    ----------
+    runs_root : path
+        Runs: ``RUNS_ROOT/<Scene>/<Instance>/change_3dgs.ply``.
+    suite : path
+        The synthetic suite the runs were made on: ``SUITE/<Scene>/<Instance>/scene.json``.
+    params : InstanceScoring
+        Clustering and matching parameters.
+    out : path
+        Output stem (a ``.json`` / ``.md`` suffix is dropped, :func:`output_stem`).
+    instances, exclude : str
+        Comma-separated globs on ``"<Scene>/<Instance>"`` of the runs to score / to leave out (:func:`find_runs`).
+    figure : path, optional
+        Also write the qualitative figure here (:func:`suite_figure`).
+    figure_view : str, optional
+        Inference view shown in the figure (default: the first grid image by name).
+    command : str, optional
+        The command line recorded in the JSON and at the top of the Markdown.
+    progress : bool
+        Print one line per scored run.
+
+    Returns
+    -------
+    dict
+        What ``OUT.json`` holds (before NaN becomes null): ``command``, ``runs_root``, ``suite``,
+        ``params``, ``totals``, ``by_type``, ``runs``, ``figure`` when asked, ``provenance``,
+        ``git_commit`` and ``git_dirty``.
+    """
     from splatkit.eval import json_value
     from splatkit.io import write_json_atomic, write_text_atomic
+    from splatkit.provenance import provenance
 
-    runs = find_runs(args.runs_root, args.instances, args.exclude)
+    runs = find_runs(runs_root, instances, exclude)
     rows = []
     for k, (name, run_dir) in enumerate(runs, 1):
-        rows.append(score_run(name, run_dir, scene_json_path(args.suite, name), args))
+        rows.append(score_run(name, run_dir, scene_json_path(suite, name), params))
         r = rows[-1]
-        print(f"[{k}/{len(runs)}] {name}: {r['n_pred']} box(es), {r['matched']}/{r['n_true']} true matched, "
-              f"precision {r['precision']:.3f}, recall {r['recall']:.3f}", flush=True)
-    params = {k: getattr(args, k) for k in ("iou", "threshold", "min_change_opacity", "eps_factor", "min_points",
-                                            "visible_fraction")}
-    result = {"command": command_line(args), "runs_root": str(args.runs_root), "suite": str(args.suite),
-              "params": params, "totals": totals(rows), "by_type": recall_by_type(rows), "runs": rows}
-    if args.figure:
-        result["figure"] = suite_figure(runs, args.figure, view=args.figure_view)
-    stem = _output_stem(args.out)
+        if progress:
+            print(f"[{k}/{len(runs)}] {name}: {r['n_pred']} box(es), {r['matched']}/{r['n_true']} true matched, "
+                  f"precision {r['precision']:.3f}, recall {r['recall']:.3f}", flush=True)
+    result = {"command": command, "runs_root": str(runs_root), "suite": str(suite),
+              "params": asdict(params), "totals": totals(rows), "by_type": recall_by_type(rows), "runs": rows}
+    if figure:
+        result["figure"] = suite_figure(runs, figure, view=figure_view)
+    prov = provenance(params)
+    result.update(provenance=prov, git_commit=prov["git_commit"], git_dirty=prov["git_dirty"])
+    stem = output_stem(out)
     clean = json.loads(json.dumps(result, default=json_value), parse_constant=lambda c: None)
     write_json_atomic(stem.with_name(stem.name + ".json"), clean)
-    md = markdown(result)
-    write_text_atomic(stem.with_name(stem.name + ".md"), md)
-    print(md)
-    print(f"wrote {stem}.json and {stem}.md" + (f", figure {args.figure}" if args.figure else ""))
-    return 0
+    write_text_atomic(stem.with_name(stem.name + ".md"), markdown(result))
+    return result

@@ -12,9 +12,8 @@ with identical settings and both are scored on the same views (:mod:`splatkit.be
 from __future__ import annotations
 
 import json
-import shlex
+import os
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -22,15 +21,14 @@ from typing import Any
 import numpy as np
 
 from splatkit.cameras import camera_extent
+from splatkit.change import DetectConfig
 from splatkit.datasets.colmap import read_model
 from splatkit.datasets.images import IMAGE_EXTENSIONS
 from splatkit.datasets.paslcd import is_inference_name
+from splatkit.provenance import provenance
 from splatkit.sfm import RegistrationResult, align_to_reference, register
 
-from .sfm_detect import _json_safe, _pct, check_reusable, detect_pair, failures, relative_pct, write_detect_report
-
-DESCRIPTION = "SfM (pycolmap) poses from raw folders vs the synthetic suite's true poses (--detect: change metrics)"
-
+from .sfm_detect import _json_safe, _pct, check_reusable, detect_pair, relative_pct
 
 
 def instance_name(instance_dir) -> str:
@@ -179,13 +177,13 @@ def register_row(instance_dir, dest, *, reuse: bool = False, **register_kwargs) 
 
 
 def bench_sfm(
-    suite_root,
-    out,
+    suite_root: str | os.PathLike,
+    out: str | os.PathLike,
     *,
     instances: list[str] | None = None,
     progress: bool = False,
-    detect=None,
-    true_runs=None,
+    detect: DetectConfig | None = None,
+    true_runs: str | os.PathLike | None = None,
     reuse: bool = False,
     **register_kwargs,
 ) -> list[dict]:
@@ -198,7 +196,8 @@ def bench_sfm(
     out : Path
         Output root; registered instances go to ``out/<Scene>/<Instance>``, SfM-pose runs to
         ``out/sfm_runs/<Scene>/<Instance>`` and the table to ``out/sfm.json`` (rewritten after
-        every instance).
+        every instance: ``instances``, the rows so far, with ``provenance``, ``git_commit`` and
+        ``git_dirty``).
     instances : list[str], optional
         ``"Scene/Instance_k"`` names to run (default: all).
     progress : bool
@@ -224,6 +223,8 @@ def bench_sfm(
     if detect is not None:  # before any registration: a clash must not cost hours first
         for inst in selected:
             check_reusable(true_runs / instance_name(inst), detect, inst)
+    prov = provenance({"register": register_kwargs, "reuse": reuse, "instances": instances,
+                       "detect": detect.to_dict() if detect is not None else None})
     rows = []
     for inst in selected:
         name = instance_name(inst)
@@ -236,7 +237,8 @@ def bench_sfm(
                 print(format_detect(row["detect"]), flush=True)
         rows.append(row)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "sfm.json").write_text(json.dumps(_json_safe(rows), indent=1, default=str) + "\n")
+        doc = {"git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"], "provenance": prov, "instances": rows}
+        (out / "sfm.json").write_text(json.dumps(_json_safe(doc), indent=1, default=str) + "\n")
     return rows
 
 
@@ -262,66 +264,3 @@ def format_detect(det: dict) -> str:
     true, sfm = det["true"][method]["miou"], det["sfm"][method]["miou"]
     return (f"{'':<24} {method} mIoU true {true:.3f} / SfM {sfm:.3f} ({_pct(relative_pct(true, sfm))}) "
             f"on {len(det['views'])} views")
-
-
-def command_line() -> str:
-    """The command as typed: ``splatkit`` and this process's arguments."""
-    return shlex.join(["splatkit", *sys.argv[1:]])
-
-
-#: ``splatkit bench`` adds the DetectConfig flags and passes the parsed configuration as ``args.detect_config``.
-DETECT_OPTIONS = True
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--suite", default="datasets/synth-paslcd", help="suite root (default: %(default)s)")
-    parser.add_argument("--out", default="runs/sfm",
-                        help="output root: registered instances and runs go here, the tables to OUT/sfm*.md/json "
-                             "(default: %(default)s)")
-    parser.add_argument("--instances", nargs="*", default=None, help="Scene/Instance_k names (default: all)")
-    parser.add_argument("--matcher", default="exhaustive", choices=["exhaustive", "sequential", "vocabtree"])
-    parser.add_argument("--mapper", default="incremental", choices=["auto", "incremental", "global"],
-                        help="reference reconstruction (see splatkit register --help; default: %(default)s)")
-    parser.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                        help="COLMAP camera model estimated before undistortion (default: %(default)s)")
-    parser.add_argument("--camera-sharing", choices=["auto", "single", "per_image"], default="auto",
-                        help="which photos share one camera model (see splatkit register --help)")
-    parser.add_argument("--max-features", type=int, default=8192, help="SIFT features per image (default: %(default)s)")
-    parser.add_argument("--threads", type=int, default=-1)
-    parser.add_argument("--reuse-registrations", action="store_true",
-                        help="keep instances already registered under OUT with the same matcher / mapper / camera "
-                             "options instead of registering them again (the global mapper's model varies between "
-                             "runs: this compares detect settings on the same poses, and resumes a stopped run)")
-    parser.add_argument("--detect", action="store_true",
-                        help="also run the change pipeline on the SfM and the true-pose instance with the detect "
-                             "options below and compare their mIoU / F1 (OUT/sfm_detect.md, OUT/sfm_detect.json)")
-    parser.add_argument("--true-runs", default=None,
-                        help="root of the true-pose runs, DIR/<Scene>/<Instance> (default: OUT/true_runs); a "
-                             "`splatkit bench suite` output folder made with the same detect options makes them "
-                             "free (stage cache; its keys do not cover code changes, so only reuse runs made with "
-                             "the current code)")
-
-
-def run(args) -> int:
-    if args.true_runs and not args.detect:
-        raise ValueError("--true-runs needs --detect")
-    rows = bench_sfm(
-        args.suite,
-        args.out,
-        instances=args.instances,
-        matcher=args.matcher,
-        mapper=args.mapper,
-        camera_model=args.camera_model,
-        camera_sharing=args.camera_sharing,
-        max_features=args.max_features,
-        num_threads=args.threads,
-        progress=True,
-        detect=args.detect_config if args.detect else None,
-        true_runs=args.true_runs,
-        reuse=args.reuse_registrations,
-    )
-    print(f"wrote {Path(args.out) / 'sfm.json'} ({len(rows)} instances; columns: reference/inference)")
-    if args.detect:
-        print("\n" + write_detect_report(rows, args.out, args.detect_config, command_line()))
-        print(f"tables: {Path(args.out) / 'sfm_detect.md'}, {Path(args.out) / 'sfm_detect.json'}")
-    return 0 if not failures(rows) else 1

@@ -354,7 +354,13 @@ def write_detect_report(rows: list[dict], out, config: DetectConfig, command: st
     long = comparison_table(rows)
     init_points = config.init_points
     md = detect_markdown(rows, long, command, init_points)
+    from splatkit.provenance import provenance
+
+    prov = provenance(config)
     doc = {
+        "git_commit": prov["git_commit"],
+        "git_dirty": prov["git_dirty"],
+        "provenance": prov,
         "command": command,
         "caption": caption(rows, long, init_points),
         "settings": config.to_dict(),

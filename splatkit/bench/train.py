@@ -16,7 +16,7 @@ of the measurement (see :func:`_baseline`); everything else is the same code.
 
 The model: the instance's SfM points, jittered copies up to the requested count, kNN scales
 (:meth:`~splatkit.gaussians.Gaussians.from_points`) and opacities spread over (0, 1) like a
-trained 3DGS; ``--model`` takes a trained PLY instead.
+trained 3DGS; ``model`` (``--model``) takes a trained PLY instead.
 """
 
 from __future__ import annotations
@@ -25,27 +25,20 @@ import json
 import os
 import statistics
 import time
+from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-DESCRIPTION = "per-step time breakdown of fit (before/after the step optimisations) on a synthetic instance"
-
 DEFAULT_INSTANCE = "datasets/synth-paslcd/Cantina/Instance_1"
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--instance", default=DEFAULT_INSTANCE, help="instance folder (default: %(default)s)")
-    parser.add_argument("--counts", type=int, nargs="+", default=[30_000, 80_000], help="Gaussian counts")
-    parser.add_argument("--steps", type=int, default=20, help="steps per measurement")
-    parser.add_argument("--repeats", type=int, default=3, help="fit timings per case (median)")
-    parser.add_argument("--modes", nargs="+", default=["before", "after"], choices=["before", "after"])
-    parser.add_argument("--model", default=None, help="a trained PLY instead of the synthetic model")
-    parser.add_argument("--change", action="store_true", help="train with the change stream (stage 3)")
-    parser.add_argument("--out", default="benchmarks/results/train_step", help="output stem (.json, .md)")
+#: Gaussian counts measured by default.
+DEFAULT_COUNTS = (30_000, 80_000)
+#: Code versions compared: the emulated pre-optimisation code and the current one.
+MODES = ("before", "after")
 
 
 def _model(instance, n: int, seed: int = 0):
@@ -205,55 +198,91 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
     return out
 
 
-def run(args) -> int:
+def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence[int] = DEFAULT_COUNTS, *,
+                steps: int = 20, repeats: int = 3, modes: Sequence[str] = MODES, model: str | os.PathLike | None = None,
+                change: bool = False, out: str | os.PathLike | None = None, command: str | None = None,
+                progress: bool = False) -> dict[str, Any]:
+    """Time ``fit`` and its stages per step for each Gaussian count and code mode.
+
+    Parameters
+    ----------
+    instance : path
+        A PASLCD-layout instance (its reference views and SfM points).
+    counts : sequence of int
+        Gaussian counts of the synthetic model (one row per count and mode).
+    steps : int
+        Steps per measurement.
+    repeats : int
+        ``fit`` timings per case (the median is reported).
+    modes : sequence of str
+        ``"before"`` (the emulated pre-optimisation code, :func:`_baseline`) and / or ``"after"``.
+    model : path, optional
+        A trained PLY instead of the synthetic model (then ``counts`` only sets the number of rows).
+    change : bool
+        Train with the change stream (stage 3) instead of the reference stage.
+    out : path, optional
+        Output stem: ``.json`` (meta, results, provenance of the training configuration) and ``.md``.
+    command : str, optional
+        The command line recorded in ``meta`` and the Markdown.
+    progress : bool
+        Print one line per row.
+
+    Returns
+    -------
+    dict
+        ``meta``, ``results`` (one dict per count and mode), ``provenance``, ``git_commit``, ``git_dirty``.
+    """
     from splatkit.change import DetectConfig, reference_extent, train_views
     from splatkit.datasets.paslcd import load_instance
     from splatkit.gaussians import Gaussians
+    from splatkit.provenance import provenance
 
-    instance = load_instance(args.instance)
-    views = train_views(instance.reference)
-    stage = "change" if args.change else "reference"
+    loaded = load_instance(instance)
+    views = train_views(loaded.reference)
+    stage = "change" if change else "reference"
     cfg = replace(DetectConfig().train_config(stage), densify=False, sh_degree_start=3)
-    extent = reference_extent(instance)
+    extent = reference_extent(loaded)
     results = []
-    for n in args.counts:
-        g = Gaussians.load_ply(args.model) if args.model else _model(instance, n)
-        if args.change:
+    for n in counts:
+        g = Gaussians.load_ply(model) if model else _model(loaded, n)
+        if change:
             g = g.with_change(0, value=0.5, opacity=0.1)
             rng = np.random.default_rng(0)
             for v in views:
                 assert v.image is not None  # train_views loads the images
                 v.change_target = torch.from_numpy((rng.random(v.image.shape[1:]) > 0.9).astype(np.float32))
-        for mode in args.modes:
+        for mode in modes:
             with _mode(mode):
                 load0 = os.getloadavg()[0]
-                fit_ms = _fit_ms(g, views, cfg, extent, args.steps, args.repeats)
-                stages = _stages(g, views, cfg, extent, args.steps)
+                fit_ms = _fit_ms(g, views, cfg, extent, steps, repeats)
+                stages = _stages(g, views, cfg, extent, steps)
                 load1 = os.getloadavg()[0]
             row = {"n": len(g), "mode": mode, "fit_ms_per_step": statistics.median(fit_ms), "fit_ms_all": fit_ms,
                    "stages_ms": stages, "loadavg_1min": [load0, load1]}
             results.append(row)
-            print(f"N={len(g):>6} {mode:>6}: fit {row['fit_ms_per_step']:7.1f} ms/step  "
-                  + " ".join(f"{k}={v:.1f}" for k, v in stages.items()), flush=True)
+            if progress:
+                print(f"N={len(g):>6} {mode:>6}: fit {row['fit_ms_per_step']:7.1f} ms/step  "
+                      + " ".join(f"{k}={v:.1f}" for k, v in stages.items()), flush=True)
     meta = {
-        "command": "splatkit bench train " + " ".join(
-            [f"--counts {' '.join(map(str, args.counts))}", f"--steps {args.steps}", f"--repeats {args.repeats}"]
-            + (["--change"] if args.change else []) + ([f"--model {args.model}"] if args.model else [])),
-        "instance": args.instance, "size": list(instance.reference[0].camera.size), "stage": stage,
+        "command": command,
+        "instance": str(instance), "size": list(loaded.reference[0].camera.size), "stage": stage,
         "torch": torch.__version__, "cpus": os.cpu_count(),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"meta": meta, "results": results}, indent=2))
-    out.with_suffix(".md").write_text(markdown(meta, results))
-    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
-    return 0
+    prov = provenance(cfg)
+    doc = {"meta": meta, "results": results, "provenance": prov, "git_commit": prov["git_commit"],
+           "git_dirty": prov["git_dirty"]}
+    if out is not None:
+        stem = Path(out)
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        stem.with_suffix(".json").write_text(json.dumps(doc, indent=2, default=str))
+        stem.with_suffix(".md").write_text(markdown(meta, results))
+    return doc
 
 
 def markdown(meta, results) -> str:
     stage_names = list(results[0]["stages_ms"]) if results else []
     lines = [f"# Training step ({meta['stage']} stage, {meta['size'][0]}x{meta['size'][1]})", "",
-             f"Command: `{meta['command']}`", "",
+             *([f"Command: `{meta['command']}`", ""] if meta.get("command") else []),
              "| N | code | fit ms/step | " + " | ".join(stage_names) + " |",
              "|---|---|---|" + "---|" * len(stage_names)]
     for r in results:

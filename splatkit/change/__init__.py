@@ -41,6 +41,7 @@ __all__ = [
     "DetectConfig", "RegistrationConfig", "ChangeMaps", "Pipeline", "PipelineResult", "fit_reference",
     "inference_candidates", "fit_change", "augment", "render_masks", "render_views", "compare", "supervision",
     "change_targets", "check_capture", "reference_extent", "instance_fingerprint", "views_fingerprint",
-    "train_views", "add_hull_seeds", "MASK_KINDS", "INIT_POINTS", "CHANGE_TARGETS", "CHANGE_SCHEDULES", "AUTO_GAUSSIANS_PER_PIXEL",
+    "train_views", "add_hull_seeds", "MASK_KINDS", "INIT_POINTS", "CHANGE_TARGETS", "CHANGE_SCHEDULES",
+    "AUTO_GAUSSIANS_PER_PIXEL",
     "PAPER_CHANGE_STEPS",
 ]

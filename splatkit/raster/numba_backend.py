@@ -15,7 +15,13 @@ changes *how* they are evaluated:
   backward needs; nothing of size (pixels x Gaussians).
 * **Backward** (:func:`_backward_kernel`), again parallel over tiles, walks each tile back to
   front from the final transmittance as 3DGS does (``T_i = T_{i+1} / (1 - α_i)``) with the
-  colour "behind" each Gaussian accumulated on the way.
+  colour "behind" each Gaussian accumulated on the way. The tile's upstream gradients are copied
+  into one contiguous per-tile block first, and each Gaussian's colour gradients are summed in a
+  small local vector that is written to its buffer row once (in the same order, so bit for bit
+  the same sums): per-pixel read-modify-writes of the shared buffer, which the compiler cannot keep
+  in registers (it cannot rule out aliasing), cost a third of the backward.
+  Where neither ``means2d`` nor ``conics`` needs a gradient (the fine-tune of the change channels
+  alone) the geometry gradient is not computed.
 * **Race-free gradients: per-intersection buffers.** A tile writes the gradient contributions of
   its Gaussians into the rows of an ``(intersections, D)`` buffer that belong to that tile (row
   ``k`` is intersection ``bins.gaussian_ids[k]`` of exactly one tile), so no two threads ever
@@ -265,26 +271,19 @@ _G_MX, _G_MY, _G_A, _G_B, _G_C, _G_O, _G_XO = range(7)
 _G_COLORS = 7
 
 
-@njit(**_JIT)
-def _dot(grad, i, j, values, g):
-    """``Σ_ch grad[i, j, ch] · values[g, ch]`` in float64."""
-    s = 0.0
-    for ch in range(values.shape[1]):
-        s += grad[i, j, ch] * np.float64(values[g, ch])
-    return s
-
-
 @njit(parallel=True, **_JIT)
 def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids,
                      tile_ranges, tiles_x, pix_x, pix_y, background, consts, t_end, x_t_end, n_stop, x_n_stop,
-                     grad_image, grad_alpha, grad_x_image, grad_x_alpha, grad_isect):
+                     grad_image, grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
     """Back-to-front gradients of every tile into ``grad_isect`` (I, 7 + C + E) float64.
 
     Each tile zeroes its own rows first, so the buffer may hold anything on entry (it is reused).
 
     Row ``k`` receives the gradient of intersection ``k`` w.r.t. ``(mx, my, a, b, c, o, x_o,
     colors..., x_values...)`` of Gaussian ``gids[k]``. Inputs as :func:`_forward_kernel`, plus its
-    saved state and the float64 upstream gradients ``grad_*`` shaped like the outputs.
+    saved state and the float64 upstream gradients ``grad_*`` shaped like the outputs. ``geometry``
+    False skips the ``(mx, my, a, b, c)`` columns (left 0): the fine-tune that trains only the change
+    channels needs no gradient through the geometry, about a fifth of the work per pixel.
 
     Per pixel, with ``T_i`` the transmittance in front of Gaussian ``i``, ``T_end`` the final one
     and ``R_i = Σ_{j>i} c_j α_j T_j + T_end·bg`` the colour behind ``i``: ``∂C/∂c_i = α_i T_i``,
@@ -406,7 +405,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                             if raw <= alpha_max:
                                 g_falloff += g_al * np.float64(xo)
                                 g_xo += g_al * np.float64(falloff)
-                    if g_falloff != 0.0:
+                    if geometry and g_falloff != 0.0:
                         g_power = g_falloff * np.float64(falloff)
                         dx64, dy64 = np.float64(dx), np.float64(dy)
                         g_a -= 0.5 * dx64 * dx64 * g_power
@@ -507,8 +506,9 @@ class _Composite(torch.autograd.Function):
             upstream.append(np.zeros(shape) if grad is None else _np(grad, torch.float64))
         gids = common[2]
         grad_isect = _scratch("grad_isect", (gids.shape[0], _G_COLORS + n_ch + n_x))
+        geometry = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         with numba.parallel_chunksize(1):
-            _backward_kernel(*arrays, *common, *state, *upstream, grad_isect)
+            _backward_kernel(*arrays, *common, *state, *upstream, geometry, grad_isect)
         n = arrays[0].shape[0]
         grad_gauss = np.zeros((n, grad_isect.shape[1]))
         _reduce_kernel(gids, grad_isect, grad_gauss)

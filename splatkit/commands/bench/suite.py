@@ -8,7 +8,7 @@ Instance_2 (different lighting) against Instance_1 (:mod:`splatkit.batching.tabl
 
 from __future__ import annotations
 
-from splatkit.batching.tables import lighting_loss, paper_table, suite_table
+from splatkit.commands.batch import add_ray_options, ray_kwargs, report
 
 DESCRIPTION = "run detect on every instance of a PASLCD-layout root and write the Table 3 summary"
 #: ``splatkit bench`` adds the DetectConfig flags and passes the parsed configuration as ``args.detect_config``.
@@ -16,8 +16,6 @@ DETECT_OPTIONS = True
 
 
 def add_arguments(p) -> None:
-    from splatkit.commands.batch import add_ray_options
-
     p.add_argument("root", help="dataset root: <root>/<Scene>/Instance_k")
     p.add_argument("--out", required=True, help="runs go to OUT/<Scene>/<Instance>; tables to OUT/suite.*")
     p.add_argument("--instances", default="*", help="glob on '<Scene>/<Instance>' (default: all)")
@@ -29,7 +27,6 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from splatkit.batching import batch
     from splatkit.batching.tables import suite_markdown
-    from splatkit.commands.batch import ray_kwargs, report
 
     result = batch(args.root, out=args.out, config=args.detect_config, instances=args.instances,
                    progress=not args.quiet, tabulate_only=args.tabulate_only, **ray_kwargs(args))
@@ -39,6 +36,3 @@ def run(args) -> int:
     print(suite_markdown(result.long))
     print(f"\ntables: {args.out}/suite.md, {args.out}/suite.json")
     return report(result.results)
-
-
-__all__ = ["suite_table", "paper_table", "lighting_loss", "add_arguments", "run", "DESCRIPTION"]

@@ -1,0 +1,37 @@
+"""``splatkit bench train``: the command line of :func:`splatkit.bench.train.bench_train`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+DESCRIPTION = "per-step time breakdown of fit (before/after the step optimisations) on a synthetic instance"
+
+
+def add_arguments(parser) -> None:
+    from splatkit.bench.train import DEFAULT_COUNTS, DEFAULT_INSTANCE, MODES
+
+    parser.add_argument("--instance", default=DEFAULT_INSTANCE, help="instance folder (default: %(default)s)")
+    parser.add_argument("--counts", type=int, nargs="+", default=list(DEFAULT_COUNTS), help="Gaussian counts")
+    parser.add_argument("--steps", type=int, default=20, help="steps per measurement")
+    parser.add_argument("--repeats", type=int, default=3, help="fit timings per case (median)")
+    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    parser.add_argument("--model", default=None, help="a trained PLY instead of the synthetic model")
+    parser.add_argument("--change", action="store_true", help="train with the change stream (stage 3)")
+    parser.add_argument("--out", default="benchmarks/results/train_step", help="output stem (.json, .md)")
+
+
+def command_line(args) -> str:
+    """The ``splatkit bench train`` command recorded with the results (counts, steps, repeats, change, model)."""
+    return "splatkit bench train " + " ".join(
+        [f"--counts {' '.join(map(str, args.counts))}", f"--steps {args.steps}", f"--repeats {args.repeats}"]
+        + (["--change"] if args.change else []) + ([f"--model {args.model}"] if args.model else []))
+
+
+def run(args) -> int:
+    from splatkit.bench.train import bench_train
+
+    bench_train(args.instance, args.counts, steps=args.steps, repeats=args.repeats, modes=args.modes,
+                model=args.model, change=args.change, out=args.out, command=command_line(args), progress=True)
+    out = Path(args.out)
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
+    return 0

@@ -41,11 +41,12 @@ _EXPORTS = {
     "ConfigError": "splatkit.errors",
     "InputError": "splatkit.errors",
     "MissingInputError": "splatkit.errors",
+    "DiskError": "splatkit.errors",
 }
 _OPTIONAL = {"view": "splatkit.viewer", "batch": "splatkit.batching", "sweep": "splatkit.batching"}
 
 __all__ = [
-    "Camera", "ChangeMaps", "ConfigError", "DetectConfig", "DetectResult", "Gaussians", "InputError", "Instance",
+    "Camera", "ChangeMaps", "ConfigError", "DetectConfig", "DiskError", "DetectResult", "Gaussians", "InputError", "Instance",
     "MissingInputError", "Pipeline", "RegistrationConfig", "SplatkitError", "View", "__version__", "batch", "detect",
     "evaluate_masks", "load_instance", "rasterize", "register", "render_masks", "render_views", "summarize", "sweep",
     "view",
@@ -56,7 +57,7 @@ if TYPE_CHECKING:
     from splatkit.cameras import Camera
     from splatkit.change import ChangeMaps, DetectConfig, Pipeline, RegistrationConfig, render_masks, render_views
     from splatkit.datasets.paslcd import Instance, View, load_instance
-    from splatkit.errors import ConfigError, InputError, MissingInputError, SplatkitError
+    from splatkit.errors import ConfigError, DiskError, InputError, MissingInputError, SplatkitError
     from splatkit.eval import evaluate_masks, summarize
     from splatkit.gaussians import Gaussians
     from splatkit.raster import rasterize

@@ -29,4 +29,8 @@ class RunLockedError(SplatkitError, RuntimeError):
     """Another live process holds the run folder."""
 
 
-__all__ = ["SplatkitError", "ConfigError", "InputError", "MissingInputError", "RunLockedError"]
+class DiskError(SplatkitError, OSError):
+    """A file could not be written (disk full, no permission); earlier files are left intact."""
+
+
+__all__ = ["SplatkitError", "ConfigError", "InputError", "MissingInputError", "RunLockedError", "DiskError"]

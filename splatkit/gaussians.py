@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from splatkit.errors import InputError, MissingInputError
+from splatkit.io import atomic_output
 from splatkit.ply_checks import PLY_FIX, ply_columns, ply_indexed, ply_vertices
 
 SH_C0 = 0.28209479177387814
@@ -268,9 +269,8 @@ class Gaussians:
         for name, values in cols.items():
             data[name] = values
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        PlyData([PlyElement.describe(data, "vertex")]).write(str(tmp))
-        os.replace(tmp, path)
+        with atomic_output(path) as tmp:
+            PlyData([PlyElement.describe(data, "vertex")]).write(str(tmp))
         return path
 
     def ply_columns(self) -> dict[str, np.ndarray]:

@@ -2,7 +2,7 @@
 
 A write goes to a temporary name beside the target and is renamed into place only once complete, so
 a failure (a full disk, a read-only folder, a kill) leaves the previous file, and every other file,
-as it was. A failed write raises :class:`~splatkit.errors.InputError` naming the file and what to do.
+as it was. A failed write raises :class:`~splatkit.errors.DiskError` naming the file and what to do.
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 
-from splatkit.errors import InputError, SplatkitError
+from splatkit.errors import DiskError, SplatkitError
 
 #: errno values of a full disk (or quota), and of a folder that cannot be written.
 _NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 _NO_PERMISSION = frozenset({errno.EACCES, errno.EPERM, errno.EROFS})
 
 
-def write_error(path: str | os.PathLike, err: OSError) -> InputError:
+def write_error(path: str | os.PathLike, err: OSError) -> DiskError:
     """The error for a write of ``path`` that failed with ``err``: names the file and what to do.
 
     Parameters
@@ -33,7 +33,7 @@ def write_error(path: str | os.PathLike, err: OSError) -> InputError:
 
     Returns
     -------
-    InputError
+    DiskError
     """
     if err.errno in _NO_SPACE:
         what = "the disk is full (or over quota): free space on it or choose an output folder on another disk"
@@ -43,7 +43,7 @@ def write_error(path: str | os.PathLike, err: OSError) -> InputError:
     else:
         what = "check the disk and the folder"
     reason = err.strerror or str(err) or type(err).__name__
-    return InputError(f"cannot write {path}: {reason}; {what}, then run the same command again "
+    return DiskError(f"cannot write {path}: {reason}; {what}, then run the same command again "
                       "(files written before this one are kept)")
 
 
@@ -72,7 +72,7 @@ def atomic_output(path: str | os.PathLike, tmp: str | os.PathLike | None = None)
 
     Raises
     ------
-    InputError
+    DiskError
         The folder, the temporary file or the rename failed (a full disk, no permission); the
         temporary file is removed and ``path`` keeps its previous content.
     """
@@ -98,7 +98,7 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
 
     Raises
     ------
-    InputError
+    DiskError
         The file cannot be written (see :func:`atomic_output`).
     """
     path = Path(path)

@@ -16,7 +16,7 @@ import pytest
 from splatkit import io as atomic_io
 from splatkit.change.cache import StageCache, save_array, save_masks
 from splatkit.datasets.images import save_image, save_mask
-from splatkit.errors import InputError
+from splatkit.errors import DiskError
 from splatkit.io import write_json_atomic
 from splatkit.masks import CandidateMasks
 
@@ -72,7 +72,7 @@ def test_failed_write_keeps_every_earlier_file_and_says_what_to_do(tmp_path, mon
         write(1)
     before = _snapshot(run)
     _fail_on(monkeypatch, name, code)
-    with pytest.raises(InputError) as err:
+    with pytest.raises(DiskError) as err:
         writers[name](2)  # the re-run's write of this file fails
     message = str(err.value)
     assert name in message and str(run) in message, message
@@ -93,7 +93,7 @@ def test_disk_filling_up_mid_write_removes_the_partial_file(tmp_path, monkeypatc
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr("splatkit.change.cache.np.save", half_then_full)
-    with pytest.raises(InputError, match="rendered_inference.npy.*free space"):
+    with pytest.raises(DiskError, match="rendered_inference.npy.*free space"):
         save_array(path, np.ones(3))
     assert path.read_bytes() == before
     assert sorted(p.name for p in path.parent.iterdir()) == ["rendered_inference.npy"]
@@ -104,7 +104,7 @@ def test_unwritable_folder_is_named(tmp_path, monkeypatch):
         raise PermissionError(errno.EACCES, "Permission denied", str(self))
 
     monkeypatch.setattr(atomic_io.Path, "mkdir", no_mkdir)
-    with pytest.raises(InputError, match=r"cannot write .*report\.json: Permission denied; the folder cannot be"):
+    with pytest.raises(DiskError, match=r"cannot write .*report\.json: Permission denied; the folder cannot be"):
         write_json_atomic(tmp_path / "new" / "report.json", {"a": 1})
 
 
@@ -114,7 +114,7 @@ def test_read_only_folder(tmp_path):
     write_json_atomic(path, {"a": 1})
     tmp_path.chmod(0o555)
     try:
-        with pytest.raises(InputError, match="make it writable"):
+        with pytest.raises(DiskError, match="make it writable"):
             write_json_atomic(path, {"a": 2})
     finally:
         tmp_path.chmod(0o755)

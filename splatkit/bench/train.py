@@ -240,7 +240,7 @@ def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence
     loaded = load_instance(instance)
     views = train_views(loaded.reference)
     stage = "change" if change else "reference"
-    cfg = replace(DetectConfig().train_config(stage), densify=False, sh_degree_start=3)
+    cfg = replace(DetectConfig().resolved(loaded).train_config(stage), densify=False, sh_degree_start=3)
     extent = reference_extent(loaded)
     results = []
     for n in counts:

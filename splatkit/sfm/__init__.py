@@ -30,7 +30,7 @@ from pathlib import Path
 
 from .align import align_to_reference
 from .cameras import camera_groups
-from .inputs import _image_sizes, _list_images, instance_names
+from .inputs import _image_sizes, _list_images, instance_names, stage_photo
 from .report import ImageReport, RegistrationResult, _check_outcome, _say, _summarise, _write_report
 from .stages import (
     MAPPERS,
@@ -153,7 +153,7 @@ def register(
         staged = work / "input"
         staged.mkdir()
         for src, name in names.items():
-            shutil.copyfile(src, staged / name)
+            stage_photo(src, staged / name)
         db = work / "database.db"
         with _quiet_colmap(2):
             t = time.perf_counter()

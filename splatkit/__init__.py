@@ -46,8 +46,8 @@ _EXPORTS = {
 _OPTIONAL = {"view": "splatkit.viewer", "batch": "splatkit.batching", "sweep": "splatkit.batching"}
 
 __all__ = [
-    "Camera", "ChangeMaps", "ConfigError", "DetectConfig", "DiskError", "DetectResult", "Gaussians", "InputError", "Instance",
-    "MissingInputError", "Pipeline", "RegistrationConfig", "SplatkitError", "View", "__version__", "batch", "detect",
+    "Camera", "ChangeMaps", "ConfigError", "DetectConfig", "DetectResult", "DiskError", "Gaussians", "InputError",
+    "Instance", "MissingInputError", "Pipeline", "RegistrationConfig", "SplatkitError", "View", "__version__", "batch", "detect",
     "evaluate_masks", "load_instance", "rasterize", "register", "render_masks", "render_views", "summarize", "sweep",
     "view",
 ]

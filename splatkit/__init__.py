@@ -47,9 +47,9 @@ _OPTIONAL = {"view": "splatkit.viewer", "batch": "splatkit.batching", "sweep": "
 
 __all__ = [
     "Camera", "ChangeMaps", "ConfigError", "DetectConfig", "DetectResult", "DiskError", "Gaussians", "InputError",
-    "Instance", "MissingInputError", "Pipeline", "RegistrationConfig", "SplatkitError", "View", "__version__", "batch", "detect",
-    "evaluate_masks", "load_instance", "rasterize", "register", "render_masks", "render_views", "summarize", "sweep",
-    "view",
+    "Instance", "MissingInputError", "Pipeline", "RegistrationConfig", "SplatkitError", "View", "__version__",
+    "batch", "detect", "evaluate_masks", "load_instance", "rasterize", "register", "render_masks", "render_views",
+    "summarize", "sweep", "view",
 ]
 
 if TYPE_CHECKING:

@@ -40,6 +40,8 @@ from splatkit.raster import rasterize
 RelightMode = Literal["none", "affine", "gain", "sh"]
 #: The modes of :func:`relight_renders` (see the module docstring).
 RELIGHT_MODES: tuple[str, ...] = ("none", "affine", "gain", "sh")
+#: Neighbours per Gaussian of the smoothness term.
+NEIGHBOURS = 8
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,12 @@ class RelightConfig:
         Adam learning rate of the per-image affine transforms.
     scale : float
         Residual scale of the Cauchy loss ``log(1 + (r / scale)²)`` (colour units in [0, 1]).
+    smoothness : float
+        Weight of the total variation of the per-Gaussian parameters over each Gaussian's
+        :data:`NEIGHBOURS` nearest Gaussians (mean ``|p_i - p_j|`` over the pairs). Shading is
+        piecewise smooth while texture is not (the Retinex assumption): the L1 penalty keeps a moved
+        shadow's sharp edge but stops per-Gaussian gains from painting a texture, such as a removed
+        decal, onto the surface. 0 turns it off.
     max_log_gain : float
         Bound on ``|log g_i|``: a gain between 1/e² and e² at the default 2 (shadows darken a surface
         by a factor of a few, not by orders of magnitude).
@@ -71,6 +79,7 @@ class RelightConfig:
     lr_gain: float = 0.05
     lr_affine: float = 5e-3
     scale: float = 0.1
+    smoothness: float = 0.0
     max_log_gain: float = 2.0
     seed: int = 0
 
@@ -79,9 +88,10 @@ class RelightConfig:
             raise ValueError(f"relight mode must be one of {', '.join(RELIGHT_MODES)}; got {self.mode!r}")
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int) or self.iterations < 1:
             raise ValueError(f"relight iterations must be an integer >= 1; got {self.iterations!r}")
-        for name in ("lr_gain", "lr_affine", "scale", "max_log_gain"):
+        for name in ("lr_gain", "lr_affine", "scale", "max_log_gain", "smoothness"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0
+                    and (value > 0 or name == "smoothness")):
                 raise ValueError(f"relight {name} must be a positive number; got {value!r}")
 
 
@@ -137,6 +147,27 @@ def cauchy_loss(pred: torch.Tensor, target: torch.Tensor, scale: float) -> torch
     return torch.log1p((r / scale) ** 2).mean()
 
 
+def neighbour_pairs(means: torch.Tensor, k: int = NEIGHBOURS) -> torch.Tensor:
+    """(N * k, 2) int64 index pairs ``(i, j)``: each Gaussian with its ``k`` nearest other Gaussians (by centre)."""
+    from scipy.spatial import cKDTree
+
+    xyz = means.detach().cpu().numpy()
+    k = min(k, len(xyz) - 1)
+    if k < 1:
+        return torch.zeros((0, 2), dtype=torch.int64, device=means.device)
+    _, idx = cKDTree(xyz).query(xyz, k=k + 1)  # the first neighbour is the point itself
+    pairs = np.stack([np.repeat(np.arange(len(xyz)), k), idx[:, 1:].ravel()], axis=1)
+    return torch.from_numpy(pairs).to(means.device)
+
+
+def total_variation(params: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """Mean ``|p_i - p_j|`` over ``pairs`` (summed over the channels of (N, C) parameters)."""
+    if len(pairs) == 0:
+        return params.sum() * 0
+    diff = (params[pairs[:, 0]] - params[pairs[:, 1]]).abs()
+    return (diff.sum(dim=1) if diff.ndim == 2 else diff).mean()
+
+
 def _model(base: Gaussians, params: torch.Tensor | None, config: RelightConfig) -> Gaussians:
     """The relit model of the current parameters (``base`` when the mode fits no per-Gaussian colour)."""
     if params is None:
@@ -184,6 +215,7 @@ def relight(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, config:
                              requires_grad=True)
         groups.append({"params": [params], "lr": config.lr_gain})
     adam = torch.optim.Adam(groups, eps=1e-15)
+    pairs = neighbour_pairs(base.means) if params is not None and config.smoothness > 0 else None
     rng = np.random.default_rng(config.seed)
     order: list[int] = []
     losses = []
@@ -196,6 +228,9 @@ def relight(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, config:
         out = rasterize(_model(base, params, config), cameras[b], backend=backend, check_finite=False)
         assert out.rgb is not None  # rendered with rgb=True
         loss = cauchy_loss(apply_affine(out.rgb, affine[b]), targets[b], config.scale)
+        if pairs is not None:
+            assert params is not None  # pairs exist only with per-Gaussian parameters
+            loss = loss + config.smoothness * total_variation(params, pairs)
         loss.backward()
         adam.step()
         adam.zero_grad(set_to_none=True)
@@ -217,8 +252,8 @@ def render_relit(relit: Relit, cameras: Sequence[Camera], *, backend: str = "aut
     return np.stack(out).astype(np.float32)
 
 
-def relight_renders(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, mode: str, *, seed: int = 0,
-                    backend: str = "auto", progress: bool = False) -> np.ndarray:
+def relight_renders(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, mode: str | RelightConfig, *,
+                    seed: int = 0, backend: str = "auto", progress: bool = False) -> np.ndarray:
     """Renders of ``g`` at ``cameras`` relit to the lighting of ``images`` (the stage-2 / stage-4 entry point).
 
     Parameters
@@ -229,8 +264,9 @@ def relight_renders(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray,
     cameras : sequence of Camera
     images : (B, H, W, 3) float32
         The photos the renders are compared with, in [0, 1].
-    mode : {"none", "affine", "gain", "sh"}
-        :data:`RELIGHT_MODES`; ``"none"`` renders ``g`` as it is.
+    mode : {"none", "affine", "gain", "sh"} or RelightConfig
+        :data:`RELIGHT_MODES` at the default settings, or the full settings; ``"none"`` renders ``g`` as
+        it is.
     seed : int
         Seed of the fit's view order.
     backend : str
@@ -243,10 +279,10 @@ def relight_renders(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray,
     (B, H, W, 3) float32
         Relit renders in [0, 1].
     """
-    relit = relight(g, cameras, images, RelightConfig(mode=mode, seed=seed), backend=backend,  # type: ignore[arg-type]
-                    progress=progress)
+    config = replace(mode, seed=seed) if isinstance(mode, RelightConfig) else RelightConfig(mode=mode, seed=seed)  # type: ignore[arg-type]
+    relit = relight(g, cameras, images, config, backend=backend, progress=progress)
     return render_relit(relit, cameras, backend=backend)
 
 
 __all__ = ["RELIGHT_MODES", "RelightConfig", "Relit", "relight", "render_relit", "relight_renders", "scaled_colors",
-           "offset_colors", "apply_affine", "cauchy_loss"]
+           "offset_colors", "apply_affine", "cauchy_loss", "neighbour_pairs", "total_variation", "NEIGHBOURS"]

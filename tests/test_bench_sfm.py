@@ -7,6 +7,7 @@ import math
 import shlex
 import shutil
 import sys
+from dataclasses import replace
 
 import pytest
 from PIL import Image
@@ -189,35 +190,37 @@ def test_true_runs_with_other_settings_are_not_overwritten(tiny_suite, tmp_path)
 
 
 def test_runs_from_before_an_option_count_with_the_behaviour_they_had(tiny_suite, tmp_path):
+    from splatkit.change import DetectConfig
+
     instance = tiny_suite / NAME
     (tmp_path / "metrics.json").write_text(json.dumps({"config": {"ref_iterations": 1500}}))
     with pytest.raises(ValueError, match="change_target 'continuous' there, 'binary' now"):
-        check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "1500"]), instance)
-    old_settings = ["--change-target", "continuous", "--no-hull-seeds", "--init-points", "sparse"]
-    check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "1500", *old_settings]),
-                   instance)
+        check_reusable(tmp_path, DetectConfig(ref_iterations=1500), instance)
+    old = DetectConfig(ref_iterations=1500, change_target="continuous", hull_seeds=False, init_points="sparse")
+    check_reusable(tmp_path, old, instance)
     with pytest.raises(ValueError, match="init_points 'sparse' there, 'interpolated' now"):
-        check_reusable(tmp_path, _config(["bench", "sfm", "--ref-iters", "1500", *old_settings[:3]]),
-                       instance)
+        check_reusable(tmp_path, replace(old, init_points="interpolated"), instance)
     with pytest.raises(ValueError, match="hull_seeds False there, True now"):
-        check_reusable(tmp_path, _config(
-            ["bench", "sfm", "--ref-iters", "1500", "--change-target", "continuous"]), instance)
+        check_reusable(tmp_path, DetectConfig(ref_iterations=1500, change_target="continuous",
+                                              init_points="sparse"), instance)
 
 
 def test_auto_settings_are_compared_as_the_run_decided_them(tiny_suite, tmp_path):
     # A run records init_points and max_gaussians as decided for its instance ("auto" is "sparse" for
     # a true-pose instance), so "auto" must match them and an explicit other value must not.
+    import splatkit
+    from splatkit.change import DetectConfig
+
     instance = tiny_suite / NAME
     run = tmp_path / "run"
-    assert main(["detect", str(instance), "--out", str(run), "--ref-iters", "2", "--change-iters", "2",
-                 "--aug-iters", "1", "--init-points", "auto", "--quiet"]) == 0
+    same = DetectConfig(ref_iterations=2, change_iterations=2, aug_iterations=1)
+    splatkit.detect(instance, out=run, config=replace(same, init_points="auto"), progress=False)
     recorded = json.loads((run / "metrics.json").read_text())["config"]
     assert recorded["init_points"] == "sparse" and recorded["max_gaussians"] != "auto"
-    same = ["bench", "sfm", "--ref-iters", "2", "--change-iters", "2", "--aug-iters", "1"]
-    check_reusable(run, _config([*same, "--init-points", "auto"]), instance)
-    check_reusable(run, _config([*same, "--init-points", "sparse"]), instance)
+    check_reusable(run, replace(same, init_points="auto"), instance)
+    check_reusable(run, replace(same, init_points="sparse"), instance)
     with pytest.raises(ValueError, match="init_points 'sparse' there, 'interpolated' now"):
-        check_reusable(run, _config([*same, "--init-points", "interpolated"]), instance)
+        check_reusable(run, replace(same, init_points="interpolated"), instance)
 
 
 def _bench_again(suite, out, *extra) -> tuple[int, dict]:

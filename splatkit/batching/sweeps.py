@@ -152,11 +152,12 @@ def write_sweep_tables(result: SweepResult, out: Path, grid: dict[str, list], ba
     n = result.long["instance"].nunique() if not result.long.empty else 0
     md = f"## mIoU / F1 per setting (mean over {n} instance(s))\n\n" + to_markdown(flat.round(3))
     write_text_atomic(out / "sweep.md", md + "\n")
+    prov = provenance(base)
     write_json_atomic(out / "sweep.json", {
-        "grid": grid, "seconds": round(result.seconds, 1), "long": result.long.to_dict(orient="records"),
+        "git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"], "grid": grid, "seconds": round(result.seconds, 1), "long": result.long.to_dict(orient="records"),
         "pivot": flat.to_dict(orient="records"),
         "failed": {r.task.name: f"{r.error} (log: {r.task.log_path})" for r in result.failed},
-        "provenance": provenance(base)})
+        "provenance": prov})
 
 
 def sweep(root: str | os.PathLike, grid: dict[str, list] | str | os.PathLike, *, out: str | os.PathLike,

@@ -97,10 +97,12 @@ def write_suite_tables(summaries: list[dict], out: str | os.PathLike, *, root: s
     out.mkdir(parents=True, exist_ok=True)
     long = suite_table(summaries)
     write_text_atomic(out / "suite_long.csv", long.to_csv(index=False))
-    result = {"root": str(root), "n_instances": len(summaries), "seconds": round(seconds, 1),
+    prov = provenance(config)
+    result = {"git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"],
+              "root": str(root), "n_instances": len(summaries), "seconds": round(seconds, 1),
               "long": long.to_dict(orient="records"), "lighting_loss": [],
               "stage_seconds": {s["instance"]: s.get("stage_seconds") for s in summaries},
-              "failed": failed or {}, "provenance": provenance(config)}
+              "failed": failed or {}, "provenance": prov}
     if not long.empty:
         result["lighting_loss"] = lighting_loss(long).to_dict(orient="records")
         write_text_atomic(out / "suite.md", suite_markdown(long) + "\n")

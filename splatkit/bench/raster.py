@@ -38,6 +38,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from typing import Any, cast
 
 import numpy as np
@@ -301,32 +302,58 @@ def _clock_hz() -> float:
     return 3.0e9
 
 
-# ----------------------------------------------------------------------------- command
-def add_arguments(parser) -> None:
-    parser.add_argument("--json", metavar="OUT", help="write the rows as JSON here")
-    parser.add_argument(
-        "--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES), help="e.g. 240x135,480x270"
-    )
-    parser.add_argument("--counts", default=",".join(str(c) for c in COUNTS), help="numbers of Gaussians")
-    parser.add_argument("--backends", default=",".join(BACKENDS))
-    parser.add_argument("--repeats", type=int, default=7, help="timed calls per case (numba)")
-    parser.add_argument(
-        "--torch-repeats", type=int, default=2, help="timed calls per case for the slow reference"
-    )
-    parser.add_argument("--cores", type=int, default=2, help="cores for the FLOP-based limit")
-    parser.add_argument(
-        "--omp-wait-policy",
-        default="PASSIVE",
-        help="OMP_WAIT_POLICY of the worker processes ('inherit' keeps yours). torch and numba "
-        "each run an OpenMP pool; with the default active wait, idle threads of one spin "
-        "on the cores the other needs, which costs 2-7x on a busy 2-core machine",
-    )
+# ----------------------------------------------------------------------------- benchmark
+def bench_raster(
+    sizes: Sequence[tuple[int, int]] = SIZES,
+    counts: Sequence[int] = COUNTS,
+    backends: Sequence[str] = BACKENDS,
+    *,
+    repeats: int = 7,
+    torch_repeats: int = 2,
+    cores: int = 2,
+    omp_wait_policy: str = "PASSIVE",
+    json_path: str | os.PathLike | None = None,
+    command: str | None = None,
+    progress: bool = False,
+) -> dict:
+    """Forward+backward time and peak RSS of each backend per (size, count), each case in a fresh process.
 
+    Parameters
+    ----------
+    sizes : sequence of (int, int)
+        Image sizes ``(width, height)``.
+    counts : sequence of int
+        Numbers of Gaussians.
+    backends : sequence of str
+        Rasterizer backends (``"torch"``, ``"numba"``).
+    repeats : int
+        Timed calls per case of the numba backend (after one warm-up call).
+    torch_repeats : int
+        Timed calls per case of the slow torch reference (no warm-up).
+    cores : int
+        Cores of the FLOP-based limit.
+    omp_wait_policy : str
+        ``OMP_WAIT_POLICY`` of the worker processes; ``"inherit"`` keeps this process's.
+    json_path : path, optional
+        Write the result here as JSON, and its Markdown table next to it (``.md``).
+    command : str, optional
+        The command line recorded in the result (default ``"splatkit bench raster"``).
+    progress : bool
+        Print the table header and one line per (size, count) as they are measured.
 
-def run(args) -> int:
-    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
-    counts = [int(c) for c in args.counts.split(",")]
-    backends = args.backends.split(",")
+    Returns
+    -------
+    dict
+        ``command``, the machine and load, versions, ``rows`` (one per size and count, with each
+        backend's measurement, the pair counts, flops and limits), ``notes``, ``provenance``,
+        ``git_commit`` and ``git_dirty``.
+    """
+    from splatkit.provenance import provenance
+
+    sizes = [(int(w), int(h)) for w, h in sizes]
+    counts, backends = [int(c) for c in counts], list(backends)
+    params = {"sizes": [list(s) for s in sizes], "counts": counts, "backends": backends, "repeats": repeats,
+              "torch_repeats": torch_repeats, "cores": cores, "omp_wait_policy": omp_wait_policy}
     clock = _clock_hz()
     rows = []
     load_at_start = os.getloadavg()
@@ -336,20 +363,21 @@ def run(args) -> int:
         + (" | speed-up  mem ratio (+MiB)" if len(backends) == 2 else "")
         + " | 2-core limit s"
     )
-    print(header)
-    print("-" * len(header))
+    if progress:
+        print(header)
+        print("-" * len(header))
     for width, height in sizes:
         for n in counts:
             row: dict[str, Any] = {"width": width, "height": height, "gaussians": n}
             for backend in backends:
-                repeats = args.torch_repeats if backend == "torch" else args.repeats
+                reps = torch_repeats if backend == "torch" else repeats
                 warmup = 0 if backend == "torch" else 1  # numba: JIT / cache load
-                row[backend] = _run_worker(backend, width, height, n, repeats, warmup, args.omp_wait_policy)
+                row[backend] = _run_worker(backend, width, height, n, reps, warmup, omp_wait_policy)
             work = pair_counts(width, height, n)
             row.update(work)
             row.update(flop_estimate(work))
-            row["limit_scalar_s"] = row["flops"] / (args.cores * clock * 2)
-            row["limit_simd_s"] = row["flops"] / (args.cores * clock * 32)
+            row["limit_scalar_s"] = row["flops"] / (cores * clock * 2)
+            row["limit_simd_s"] = row["flops"] / (cores * clock * 32)
             if "torch" in row and "numba" in row:
                 row["speedup"] = row["torch"]["median_s"] / row["numba"]["median_s"]
                 row["peak_rss_ratio"] = row["numba"]["peak_rss_mib"] / row["torch"]["peak_rss_mib"]
@@ -357,26 +385,26 @@ def run(args) -> int:
                     row["torch"]["peak_over_before_mib"], 1e-9
                 )
             rows.append(row)
-            cells = " | ".join(
-                f"{row[b]['median_s']:12.4f} {row[b]['peak_rss_mib']:9.0f} "
-                f"{row[b]['peak_over_before_mib']:7.0f}"
-                for b in backends
-            )
-            extra = (
-                f" | {row['speedup']:7.1f}x  {row['peak_rss_ratio']:5.2f} "
-                f"({row['peak_over_before_ratio']:.3f})"
-                if "speedup" in row
-                else ""
-            )
-            print(f"{width:>4}x{height:<4} {n:>7} | {cells}{extra} | {row['limit_scalar_s']:.4f}", flush=True)
+            if progress:
+                cells = " | ".join(
+                    f"{row[b]['median_s']:12.4f} {row[b]['peak_rss_mib']:9.0f} "
+                    f"{row[b]['peak_over_before_mib']:7.0f}"
+                    for b in backends
+                )
+                extra = (
+                    f" | {row['speedup']:7.1f}x  {row['peak_rss_ratio']:5.2f} "
+                    f"({row['peak_over_before_ratio']:.3f})"
+                    if "speedup" in row
+                    else ""
+                )
+                print(f"{width:>4}x{height:<4} {n:>7} | {cells}{extra} | {row['limit_scalar_s']:.4f}", flush=True)
+    prov = provenance(params)
     result = {
-        "command": "splatkit bench raster " + " ".join(sys.argv[3:])
-        if len(sys.argv) > 3
-        else "splatkit bench raster",
+        "command": command or "splatkit bench raster",
         "cpu_count": os.cpu_count(),
         "clock_hz": clock,
-        "cores_for_limit": args.cores,
-        "omp_wait_policy": args.omp_wait_policy,
+        "cores_for_limit": cores,
+        "omp_wait_policy": omp_wait_policy,
         "load_average_at_start": load_at_start,
         "load_average_at_end": os.getloadavg(),
         "torch": torch.__version__,
@@ -385,18 +413,20 @@ def run(args) -> int:
         "notes": "forward+backward of rasterize() with the change stream (the training step's render); "
         "median over repeats after one warm-up; each case in a fresh process; peak RSS is VmHWM "
         "after a reset past the warm-up, +MiB is peak minus the RSS at the reset.",
+        "provenance": prov,
+        "git_commit": prov["git_commit"],
+        "git_dirty": prov["git_dirty"],
     }
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        tmp = args.json + ".tmp"
+    if json_path is not None:
+        json_path = os.fspath(json_path)
+        os.makedirs(os.path.dirname(os.path.abspath(json_path)), exist_ok=True)
+        tmp = json_path + ".tmp"
         with open(tmp, "w") as f:
             json.dump(result, f, indent=2)
-        os.replace(tmp, args.json)
-        md = os.path.splitext(args.json)[0] + ".md"
-        with open(md, "w") as f:
+        os.replace(tmp, json_path)
+        with open(os.path.splitext(json_path)[0] + ".md", "w") as f:
             f.write(markdown(result))
-        print(f"wrote {args.json} and {md}")
-    return 0
+    return result
 
 
 def markdown(result: dict) -> str:

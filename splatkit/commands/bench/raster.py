@@ -37,12 +37,9 @@ def command_line() -> str:
 
 
 def run(args) -> int:
-    import splatkit.bench.raster as raster
+    from splatkit.bench.raster import bench_raster
 
-    bench_raster = getattr(raster, "bench_raster", None)
-    if bench_raster is None:  # removed once bench_raster lands
-        return raster.run(args)  # type: ignore[attr-defined]
-    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    sizes = [(int(w), int(h)) for w, h in (s.split("x") for s in args.sizes.split(","))]
     counts = [int(c) for c in args.counts.split(",")]
     bench_raster(sizes, counts, args.backends.split(","), repeats=args.repeats, torch_repeats=args.torch_repeats,
                  cores=args.cores, omp_wait_policy=args.omp_wait_policy, json_path=args.json,

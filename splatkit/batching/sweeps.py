@@ -154,7 +154,8 @@ def write_sweep_tables(result: SweepResult, out: Path, grid: dict[str, list], ba
     write_text_atomic(out / "sweep.md", md + "\n")
     prov = provenance(base)
     write_json_atomic(out / "sweep.json", {
-        "git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"], "grid": grid, "seconds": round(result.seconds, 1), "long": result.long.to_dict(orient="records"),
+        "git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"], "grid": grid,
+        "seconds": round(result.seconds, 1), "long": result.long.to_dict(orient="records"),
         "pivot": flat.to_dict(orient="records"),
         "failed": {r.task.name: f"{r.error} (log: {r.task.log_path})" for r in result.failed},
         "provenance": prov})

@@ -6,6 +6,7 @@ Every notebook starts with ``s = notebook.settings("<name>")``; no method logic 
 notebook: the pipeline is :mod:`splatkit.change`, called through the library.
 """
 
+from splatkit.datasets.paslcd import load_instance
 from splatkit.notebook.plots import (
     QUALITATIVE_COLUMNS,
     bar_chart,
@@ -62,7 +63,7 @@ __all__ = [
     "PAPER_ITERATIONS", "QUALITATIVE_COLUMNS", "REAL_DATASETS", "RUNS_ENV", "Run", "SMOKE_ENV", "SMOKE_ITERATIONS",
     "SUITE_RUNS_ENV", "Settings", "bar_chart", "box_edges", "change_static_rows", "continuous_scores",
     "error_overlay", "external_masks", "final_row", "gt_masks", "instance_dirs", "instance_means", "is_smoke",
-    "iterations", "limited_views", "pairwise_rows", "paper_vs_ours", "plot_limited_views", "pointcloud_figure",
-    "print_banner", "qualitative_panels", "repo_root", "run_instance", "run_suite", "save_figure", "score",
+    "iterations", "limited_views", "load_instance", "pairwise_rows", "paper_vs_ours", "plot_limited_views",
+    "pointcloud_figure", "print_banner", "qualitative_panels", "repo_root", "run_instance", "run_suite", "save_figure", "score",
     "seed_cache", "settings", "show_grid", "smoke_suite", "unseen_scores", "write_masks",
 ]

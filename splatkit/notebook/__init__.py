@@ -64,6 +64,6 @@ __all__ = [
     "SUITE_RUNS_ENV", "Settings", "bar_chart", "box_edges", "change_static_rows", "continuous_scores",
     "error_overlay", "external_masks", "final_row", "gt_masks", "instance_dirs", "instance_means", "is_smoke",
     "iterations", "limited_views", "load_instance", "pairwise_rows", "paper_vs_ours", "plot_limited_views",
-    "pointcloud_figure", "print_banner", "qualitative_panels", "repo_root", "run_instance", "run_suite", "save_figure", "score",
-    "seed_cache", "settings", "show_grid", "smoke_suite", "unseen_scores", "write_masks",
+    "pointcloud_figure", "print_banner", "qualitative_panels", "repo_root", "run_instance", "run_suite",
+    "save_figure", "score", "seed_cache", "settings", "show_grid", "smoke_suite", "unseen_scores", "write_masks",
 ]

@@ -12,8 +12,9 @@ Modes (:data:`RELIGHT_MODES`):
 - ``"none"``: the paper (no relighting).
 - ``"affine"``: one affine colour transform per image, ``A_b · rgb + t_b`` (3x3 + 3), fitted to
   each photo: the light's colour and the ambient level, not moved shadows.
-- ``"gain"``: one grey shading gain per Gaussian, ``c_i -> g_i · c_i``, shared by every view, plus
-  the per-image affine. A moved shadow or changed shading is a per-surface brightness factor that
+- ``"gain"``: one grey shading gain per Gaussian, ``c_i -> g_i · c_i``, shared by every view and
+  piecewise smooth over neighbouring Gaussians (``RelightConfig.smoothness``), plus the per-image
+  affine. A moved shadow or changed shading is a per-surface brightness factor that
   every view agrees on; a recolour (another hue) cannot be made by a grey gain, and an added or
   removed object asks the surface behind it for different gains in different views.
 - ``"sh"``: a free colour offset per Gaussian (its degree-0 SH coefficient) plus the per-image
@@ -66,7 +67,9 @@ class RelightConfig:
         :data:`NEIGHBOURS` nearest Gaussians (mean ``|p_i - p_j|`` over the pairs). Shading is
         piecewise smooth while texture is not (the Retinex assumption): the L1 penalty keeps a moved
         shadow's sharp edge but stops per-Gaussian gains from painting a texture, such as a removed
-        decal, onto the surface. 0 turns it off.
+        decal, onto the surface. 0 turns it off; the default 10 is the value measured on the harsh
+        synthetic instances (without it, ``"gain"`` absorbed most removed decals and half the added
+        objects of Cantina/Instance_3).
     max_log_gain : float
         Bound on ``|log g_i|``: a gain between 1/e² and e² at the default 2 (shadows darken a surface
         by a factor of a few, not by orders of magnitude).
@@ -79,7 +82,7 @@ class RelightConfig:
     lr_gain: float = 0.05
     lr_affine: float = 5e-3
     scale: float = 0.1
-    smoothness: float = 0.0
+    smoothness: float = 10.0
     max_log_gain: float = 2.0
     seed: int = 0
 
@@ -164,7 +167,8 @@ def total_variation(params: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
     """Mean ``|p_i - p_j|`` over ``pairs`` (summed over the channels of (N, C) parameters)."""
     if len(pairs) == 0:
         return params.sum() * 0
-    diff = (params[pairs[:, 0]] - params[pairs[:, 1]]).abs()
+    # index_select's backward is a scatter-add, several times faster on the CPU than advanced indexing's.
+    diff = (params.index_select(0, pairs[:, 0]) - params.index_select(0, pairs[:, 1])).abs()
     return (diff.sum(dim=1) if diff.ndim == 2 else diff).mean()
 
 

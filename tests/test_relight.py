@@ -12,11 +12,13 @@ from splatkit.raster import rasterize
 from splatkit.relight import (
     RelightConfig,
     apply_affine,
+    neighbour_pairs,
     offset_colors,
     relight,
     relight_renders,
     render_relit,
     scaled_colors,
+    total_variation,
 )
 
 SIZE = 32
@@ -104,11 +106,11 @@ def test_gain_fits_the_shadow_but_not_the_recolour(scene):
 
 
 def test_sh_mode_absorbs_the_recolour(scene):
-    # The free colour offset explains the hue change too: why "gain" is the robust option.
+    # A free (unsmoothed) colour offset explains the hue change too: why "gain" is the robust option.
     colors, shadow, recolor, cams = scene
     photos = _photos(colors, shadow, recolor, cams)
     mark = np.where(recolor[:, None], [1.0, 0, 0], [0.0, 0, 0])
-    after = relight_renders(_plane(colors), cams, photos, "sh", backend="torch")
+    after = relight_renders(_plane(colors), cams, photos, RelightConfig(mode="sh", smoothness=0.0), backend="torch")
     assert _region_error(after, photos, cams, mark) < 0.06
 
 
@@ -134,3 +136,32 @@ def test_geometry_and_change_channels_stay_frozen(scene):
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
         RelightConfig(**kwargs)
+
+
+def test_neighbour_pairs_and_total_variation():
+    means = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5]])
+    pairs = neighbour_pairs(means, k=2)
+    assert pairs.shape == (8, 2) and bool((pairs[:, 0] != pairs[:, 1]).all())
+    assert set(pairs[pairs[:, 0] == 0, 1].tolist()) == {1, 2}
+    flat = torch.zeros(4)
+    assert float(total_variation(flat, pairs)) == 0
+    step = torch.tensor([0.0, 0, 0, 1])
+    # Gaussian 3 is far from the others: only the pairs that join it to them differ, by 1 each.
+    expect = float(((pairs[:, 0] == 3) ^ (pairs[:, 1] == 3)).float().mean())
+    assert float(total_variation(step, pairs)) == pytest.approx(expect)
+
+
+def test_smoothness_keeps_a_fine_texture_out_of_the_gains():
+    # A removed checkerboard decal: a per-Gaussian gain can paint it away, a smooth one cannot.
+    g = _plane(np.tile([0.5, 0.5, 0.5], (256, 1)))
+    xy = g.means.numpy()[:, :2]
+    checker = ((np.floor(xy[:, 0] * 7.5) + np.floor(xy[:, 1] * 7.5)) % 2 == 0) & (np.abs(xy).max(1) < 0.5)
+    cams = _cameras()[:3]
+    decal = np.tile([0.5, 0.5, 0.5], (256, 1))
+    decal[checker] = 0.15
+    before = _plane(decal)  # the reference had the decal; the photos do not
+    photos = _render(g, cams).astype(np.float32)
+    free = relight_renders(before, cams, photos, RelightConfig(iterations=200, smoothness=0.0), backend="torch")
+    smooth = relight_renders(before, cams, photos, RelightConfig(iterations=200), backend="torch")
+    err = lambda r: float(np.abs(r - photos).mean())  # noqa: E731
+    assert err(smooth) > 2 * err(free)

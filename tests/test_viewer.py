@@ -233,8 +233,9 @@ def test_browser_shows_the_splats_and_the_change(viewer, tmp_path):
             heat = _wait_for(page, lambda shot: _warm(shot)[where].mean() > 0.5,
                              "the heat-map's change colours where the changed Gaussians are")
             viewer.set_mode("rgb")
-            rgb = _wait_for(page, lambda shot: _not_blank(shot) and _magenta(shot).mean() < 0.2 * where.mean(),
-                            "the RGB splats")
+            # The previous mode's frame also has no magenta: wait until the canvas has left the heat map.
+            rgb = _wait_for(page, lambda shot: _not_blank(shot) and _magenta(shot).mean() < 0.2 * where.mean()
+                            and np.abs(shot.astype(int) - heat.astype(int)).mean() > 3, "the RGB splats")
             shot = SCREENSHOT if os.environ.get("SPLATKIT_UPDATE_FIGURES") == "1" else tmp_path / "viewer.png"
             page.screenshot(path=str(shot))  # with the GUI and labels, for docs/VIEWER.md
             assert shot.stat().st_size > 10_000

@@ -38,9 +38,12 @@ def align_to_reference(estimated: list[Camera], truth: list[Camera]):
     for c in common:
         true = truth_by[c.name]
         R_aligned = c.R @ R.T  # world-to-camera rotation expressed in the true frame
-        cos = (np.trace(R_aligned @ true.R.T) - 1) / 2
+        M = R_aligned @ true.R.T
+        # atan2 of the angle's sine and cosine: arccos of the cosine alone loses half the digits near 0
+        sin = np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]) / 2
+        cos = (np.trace(M) - 1) / 2
         errors[c.name] = {
-            "rotation_deg": float(np.degrees(np.arccos(np.clip(cos, -1, 1)))),
+            "rotation_deg": float(np.degrees(np.arctan2(sin, cos))),
             "center": float(np.linalg.norm(scale * R @ c.center + t - true.center)),
         }
     return scale, R, t, errors

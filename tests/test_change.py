@@ -243,3 +243,12 @@ def test_final_method_beats_feature_difference(first_run, instance):
     feature_diff, final = miou(result.inf_masks.feature_diff), miou(result.maps.binary)
     print(f"Feature Diff {feature_diff:.3f}, final {final:.3f}")
     assert final >= feature_diff + 0.08, (feature_diff, final)
+
+
+def test_relight_option_changes_the_candidates_but_not_feature_difference(first_run, instance, tmp_path):
+    run = _copy_of(first_run[0], tmp_path)
+    relit = Pipeline(instance, run, replace(FAST, relight="affine"), progress=False).run()
+    assert relit.stage_seconds["reference"] == 0.0 and relit.stage_seconds["candidates"] > 0.0
+    plain = first_run[1].inf_masks
+    np.testing.assert_array_equal(relit.inf_masks.feature_diff, plain.feature_diff)  # the baseline stays the paper's
+    assert not np.array_equal(relit.inf_masks.structure, plain.structure)

@@ -25,6 +25,7 @@ Device = Literal["cpu", "cuda", "auto"]
 Matcher = Literal["exhaustive", "sequential", "vocabtree"]
 Mapper = Literal["incremental", "global", "auto"]
 CameraSharing = Literal["auto", "single", "per_image"]
+Relight = Literal["none", "affine", "gain", "sh"]
 
 MASK_KINDS = ("f", "s", "fs")
 INIT_POINTS: tuple[str, ...] = get_args(InitPoints)
@@ -33,6 +34,7 @@ CHANGE_SCHEDULES: tuple[str, ...] = get_args(ChangeSchedule)
 BACKENDS: tuple[str, ...] = get_args(Backend)
 DEVICES: tuple[str, ...] = get_args(Device)
 CAMERA_SHARING: tuple[str, ...] = get_args(CameraSharing)
+RELIGHT_MODES: tuple[str, ...] = get_args(Relight)
 #: Densification budget of ``max_gaussians="auto"``, per pixel of one reference image.
 AUTO_GAUSSIANS_PER_PIXEL = 1.0
 #: Steps that train the change channels in the paper: 3000 joint + 3000 augmented.
@@ -161,6 +163,11 @@ class DetectConfig:
         Learning rate of c̃. ``None``: the paper's (SH dc lr / 20 = 1.25e-4) times
         ``max(1, 6000 / (change_iterations + aug_iterations))``, which keeps c̃'s reach at the paper's
         6000 change steps when a run has fewer.
+    relight : {"none", "affine", "gain", "sh"}
+        Relight the rendered model to the lighting of the photos it is compared with before the candidate
+        masks (:mod:`splatkit.relight`; geometry frozen, a robust loss): ``"none"`` is the paper's. Off by
+        default: measured on one harsh-relighting instance only (Cantina/Instance_3: final mIoU 0.440 ->
+        0.521 with ``"gain"``, with lower recall on added objects and decals).
     sh_degree : int
         SH degree of the RGB colours, 0..3.
     init_points : {"interpolated", "sparse", "auto"}
@@ -198,6 +205,7 @@ class DetectConfig:
     change_schedule: ChangeSchedule = "restart"
     hull_seeds: bool = True
     change_lr: float | None = None
+    relight: Relight = "none"
     sh_degree: int = 3
     init_points: InitPoints = "interpolated"
     max_gaussians: int | Literal["auto"] | None = "auto"
@@ -222,6 +230,7 @@ class DetectConfig:
         _choice("change_target", self.change_target, CHANGE_TARGETS)
         _choice("change_schedule", self.change_schedule, CHANGE_SCHEDULES)
         _choice("backend", self.backend, BACKENDS)
+        _choice("relight", self.relight, RELIGHT_MODES)
         _choice("device", self.device, DEVICES)
         for name in ("change_sh_degree", "sh_degree"):
             value = getattr(self, name)
@@ -380,5 +389,6 @@ def _from_mapping(cls, values: dict[str, Any], source: str, base=None):
 
 __all__ = [
     "DetectConfig", "RegistrationConfig", "MASK_KINDS", "INIT_POINTS", "CHANGE_TARGETS", "CHANGE_SCHEDULES",
-    "BACKENDS", "DEVICES", "CAMERA_SHARING", "AUTO_GAUSSIANS_PER_PIXEL", "PAPER_CHANGE_STEPS", "AUTO_DOWNSCALE_WIDTH",
+    "BACKENDS", "DEVICES", "CAMERA_SHARING", "RELIGHT_MODES", "AUTO_GAUSSIANS_PER_PIXEL", "PAPER_CHANGE_STEPS",
+    "AUTO_DOWNSCALE_WIDTH",
 ]

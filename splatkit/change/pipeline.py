@@ -41,8 +41,9 @@ from splatkit.eval import THRESHOLD
 from splatkit.gaussians import Gaussians
 from splatkit.masks import CandidateMasks
 
-#: Fields that change neither what the stages compute nor their order of random draws.
-_NOT_IN_KEYS = ("masks", "augment", "alpha_filter", "downscale", "device", "registration")
+#: Fields left out of the change stage's key: they change neither what it computes nor its random draws, or
+#: (``relight``) they reach it only through the candidate masks, whose digest is in the key.
+_NOT_IN_KEYS = ("masks", "augment", "alpha_filter", "downscale", "device", "registration", "relight")
 
 
 @dataclass
@@ -124,7 +125,8 @@ class Pipeline:
                             lambda: save_model(fit_reference(inst, cfg, progress=self.progress), c / "reference.ply"),
                             lambda: Gaussians.load_ply(c / "reference.ply"), seconds)
 
-        cand_key = stage_key("candidates", ref_key, inf_fingerprint, cfg.features, cfg.weights, cfg.seed)
+        relight = () if cfg.relight == "none" else (cfg.relight,)  # caches made without the option keep their key
+        cand_key = stage_key("candidates", ref_key, inf_fingerprint, cfg.features, cfg.weights, cfg.seed, *relight)
 
         def candidates():
             rendered, _, masks = inference_candidates(g_ref, inst, cfg, self.extractor)
@@ -150,7 +152,7 @@ class Pipeline:
 
         g_final, ref_masks = g_change, None
         if cfg.augment and cfg.aug_iterations > 0:
-            aug_key = stage_key("augment", change_key, cfg.aug_iterations)  # change_key holds change_target
+            aug_key = stage_key("augment", change_key, cfg.aug_iterations, *relight)  # change_key: change_target
 
             def augmented():
                 g, masks = augment(g_change, inst, targets, cfg, extractor=self.extractor, progress=self.progress)

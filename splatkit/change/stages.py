@@ -15,7 +15,7 @@ Images are (B, H, W, 3) float32 RGB in [0, 1]; masks and maps (B, H, W) float32.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import cast
 
@@ -131,9 +131,23 @@ def inference_candidates(g_ref: Gaussians, instance: Instance, config: DetectCon
     alpha : (B, H, W) float32
     masks : CandidateMasks
     """
-    rendered, alpha, _ = render_views(g_ref, [v.camera for v in instance.inference], backend=config.backend,
-                                      device=config.device)
-    return rendered, alpha, compare(rendered, _stack_images(instance.inference), config, extractor)
+    cameras = [v.camera for v in instance.inference]
+    rendered, alpha, _ = render_views(g_ref, cameras, backend=config.backend, device=config.device)
+    real = _stack_images(instance.inference)
+    masks = compare(rendered, real, config, extractor)
+    if config.relight != "none":
+        # The Feature Difference baseline stays the paper's: the plain render against the photo.
+        relit = _relit(g_ref, cameras, real, config)
+        masks = replace(compare(relit, real, config, extractor), feature_diff=masks.feature_diff)
+    return rendered, alpha, masks
+
+
+def _relit(g: Gaussians, cameras: list[Camera], images: np.ndarray, config: DetectConfig) -> np.ndarray:
+    """(B, H, W, 3) renders of ``g`` relit to the lighting of ``images`` (``config.relight``)."""
+    from splatkit.relight import relight_renders
+
+    return relight_renders(_on_device(g, config.device), cameras, images, config.relight, seed=config.seed,
+                           backend=config.backend)
 
 
 def change_targets(masks: np.ndarray, config: DetectConfig) -> np.ndarray:
@@ -200,8 +214,10 @@ def augment(
     ref_masks : CandidateMasks
         The candidate masks of the reference views (what augmentation added).
     """
-    rendered, _, _ = render_views(g_change, [v.camera for v in instance.reference], backend=config.backend,
-                                  device=config.device)
+    cameras = [v.camera for v in instance.reference]
+    rendered, _, _ = render_views(g_change, cameras, backend=config.backend, device=config.device)
+    if config.relight != "none":
+        rendered = _relit(g_change, cameras, _stack_images(instance.reference), config)
     ref_masks = compare(rendered, _stack_images(instance.reference), config, extractor)
     ref_targets = change_targets(ref_masks.select(config.masks if config.masks in MASK_KINDS else "fs"), config)
     views = train_views(instance.inference, inf_targets, with_images=False)

@@ -43,6 +43,9 @@ _METHOD_FLAGS: list[tuple[tuple[str, ...], str, dict]] = [
                                              "<= 320; the paper trains PASLCD at 1/8)"}),
     (("--max-gaussians",), "max_gaussians", {"help": "densification budget: a count, auto (default: one per "
                                                      "reference pixel) or none (unlimited, as 3DGS)"}),
+    (("--relight",), "relight", {"choices": ["none", "affine", "gain", "sh"],
+                                 "help": "relight the rendered model to the photos' lighting before comparing "
+                                         "(default none, the paper's; see splatkit.relight)"}),
     (("--seed",), "seed", {"type": int, "help": "seed of every random choice (default 0)"}),
     (("--backend",), "backend", {"choices": BACKENDS, "help": "rasterizer (default auto)"}),
     (("--device",), "device", {"choices": DEVICES, "help": "where tensors live (default cpu)"}),

@@ -93,13 +93,19 @@ def _posed_on_stored_pixels(stored: tuple[int, int], size: tuple[int, int] | Non
     return abs(aspect - math.log(stored[0] / stored[1])) < abs(aspect - math.log(stored[1] / stored[0]))
 
 
-def _open(path, size: tuple[int, int] | None = None, draft: bool = False) -> Image.Image:
-    """Decode ``path`` upright (see the module notes), at no less than ``size`` for a JPEG with ``draft``."""
+def _readable(path) -> Path:
+    """``path`` as a Path once it exists and, for HEIC, once its reader is installed."""
     path = Path(path)
     if not path.is_file():
         raise MissingInputError(f"image file not found: {path}")
     if path.suffix.lower() in HEIF_EXTENSIONS:
         _require_heif(path)
+    return path
+
+
+def _open(path, size: tuple[int, int] | None = None, draft: bool = False) -> Image.Image:
+    """Decode ``path`` upright (see the module notes), at no less than ``size`` for a JPEG with ``draft``."""
+    path = _readable(path)
     try:
         img = Image.open(path)
         orientation = _orientation(img)
@@ -126,11 +132,7 @@ def photo_header(path) -> tuple[str | None, str, int]:
     InputError
         The header cannot be read, or the file is HEIC without pillow-heif.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise MissingInputError(f"image file not found: {path}")
-    if path.suffix.lower() in HEIF_EXTENSIONS:
-        _require_heif(path)
+    path = _readable(path)
     try:
         with Image.open(path) as img:
             return img.format, img.mode, _orientation(img)

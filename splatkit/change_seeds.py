@@ -28,6 +28,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from splatkit.cameras import Camera
+from splatkit.eval import THRESHOLD
 
 #: Fraction of the free-space views that must mark a point (the method's threshold).
 MARKED_FRACTION = 0.5
@@ -88,16 +89,16 @@ def free_space_votes(
     marked = np.zeros(len(points), np.int32)
     for cam, depth, alpha, mask in zip(cameras, depths, alphas, masks):
         idx, r, c, z = _pixels(cam, points, depth.shape)
-        free = (alpha[r, c] >= 0.5) & (z < depth[r, c] - margin)
+        free = (alpha[r, c] >= THRESHOLD) & (z < depth[r, c] - margin)
         idx, r, c = idx[free], r[free], c[free]
         seen[idx] += 1
-        marked[idx] += mask[r, c] >= 0.5
+        marked[idx] += mask[r, c] >= THRESHOLD
     return seen, marked
 
 
 def voxel_size(cameras: Sequence[Camera], depths: np.ndarray, alphas: np.ndarray) -> float:
     """Voxel edge: :data:`VOXEL_PIXELS` pixel footprints at the median rendered depth."""
-    opaque = [d[a >= 0.5] for d, a in zip(depths, alphas)]
+    opaque = [d[a >= THRESHOLD] for d, a in zip(depths, alphas)]
     values = np.concatenate(opaque) if opaque else np.zeros(0)
     if values.size == 0:
         raise ValueError("the reference renders no opaque pixel at the inference poses: nothing to vote on")
@@ -169,7 +170,7 @@ def _mean_marked_colour(points, cameras, images, masks) -> np.ndarray:
     count = np.zeros(len(points), np.int64)
     for cam, image, mask in zip(cameras, images, masks):
         idx, r, c, _ = _pixels(cam, points, mask.shape)
-        on = mask[r, c] >= 0.5
+        on = mask[r, c] >= THRESHOLD
         total[idx[on]] += image[r[on], c[on]]
         count[idx[on]] += 1
     return (total / np.maximum(count, 1)[:, None]).astype(np.float32)

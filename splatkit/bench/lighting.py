@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pandas as pd
 
-DESCRIPTION = "relative mIoU / F1 loss per method of the mild (Instance_2) and harsh (Instance_3) lighting instances"
 #: Lighting of each instance of the synthetic suite, against its inference capture.
 LIGHTING = {"Instance_1": "same", "Instance_2": "mild", "Instance_3": "harsh"}
 
@@ -55,29 +54,20 @@ def lighting_losses(long: pd.DataFrame, metrics: tuple[str, ...] = ("miou", "mf1
                            ignore_index=True) if not out.empty else out
 
 
-def add_arguments(p) -> None:
-    p.add_argument("runs", nargs="+", help="suite outputs (folders holding suite_long.csv) or suite_long.csv files")
-    p.add_argument("--out", default=None, help="also write the table as OUT.csv, OUT.md and OUT.json")
-
-
-def _long_of(path: str) -> pd.DataFrame:
+def long_of(path: str | Path) -> pd.DataFrame:
+    """The long suite table of a suite output folder (its ``suite_long.csv``) or of a CSV file."""
     p = Path(path)
     return pd.read_csv(p / "suite_long.csv" if p.is_dir() else p)
 
 
-def run(args) -> int:
-    from splatkit.eval import to_markdown, write_tables
-
+def bench_lighting(runs: list[str | Path]) -> pd.DataFrame:
+    """:func:`lighting_losses` of every suite output in ``runs``, with a ``run`` column (the folder's name)."""
     tables = []
-    for path in args.runs:
-        table = lighting_losses(_long_of(path))
+    for path in runs:
+        table = lighting_losses(long_of(path))
         table.insert(0, "run", Path(path).name if Path(path).is_dir() else Path(path).parent.name)
         tables.append(table)
-    table = pd.concat(tables, ignore_index=True)
-    print(to_markdown(table))
-    if args.out:
-        write_tables(table, args.out)
-    return 0
+    return pd.concat(tables, ignore_index=True)
 
 
-__all__ = ["DESCRIPTION", "LIGHTING", "lighting_losses", "add_arguments", "run"]
+__all__ = ["LIGHTING", "lighting_losses", "long_of", "bench_lighting"]

@@ -8,13 +8,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from splatkit.eval import THRESHOLD
 from splatkit.notebook.runs import Run
 from splatkit.notebook.settings import Settings
 
 
 def error_overlay(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """(H, W, 3) colouring of a prediction: true positives white, false positives green, false negatives red."""
-    p, g = np.asarray(pred) >= 0.5, np.asarray(gt) >= 0.5
+    p, g = np.asarray(pred) >= THRESHOLD, np.asarray(gt) >= THRESHOLD
     out = np.zeros(p.shape + (3,), np.float32)
     out[p & g] = 1.0
     out[p & ~g] = (0.1, 0.85, 0.2)

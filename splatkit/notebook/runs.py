@@ -11,7 +11,7 @@ import pandas as pd
 
 from splatkit.change import DetectConfig, Pipeline, PipelineResult, render_masks
 from splatkit.datasets.paslcd import Instance, iter_instance_dirs, load_instance
-from splatkit.eval import evaluate_masks, summarize
+from splatkit.eval import THRESHOLD, evaluate_masks, summarize
 from splatkit.notebook.settings import Settings, repo_root
 
 
@@ -192,7 +192,7 @@ def write_masks(folder: str | os.PathLike, views, masks: np.ndarray) -> Path:
 
     folder = Path(folder)
     for v, m in zip(views, masks):
-        save_mask(folder / f"{Path(v.name).stem}.png", np.asarray(m) >= 0.5)
+        save_mask(folder / f"{Path(v.name).stem}.png", np.asarray(m) >= THRESHOLD)
     return folder
 
 
@@ -249,7 +249,7 @@ def continuous_scores(run: Run) -> list[dict]:
 
     r, views = run.result, run.instance.inference
     gts = gt_masks(views)
-    alpha_ok = r.maps.alpha >= 0.5 if run.config.alpha_filter else np.ones_like(r.maps.alpha, bool)
+    alpha_ok = r.maps.alpha >= THRESHOLD if run.config.alpha_filter else np.ones_like(r.maps.alpha, bool)
     rows = []
     for method, maps in (("Feature Diff", r.inf_masks.feature), ("Ours", r.maps.change * alpha_ok)):
         preds = {v.name: m for v, m in zip(views, maps)}
@@ -267,7 +267,7 @@ def change_static_rows(run: Run) -> list[dict]:
     gts = gt_masks(views)
     rows = []
     for method, maps in (("Feature Diff", r.inf_masks.feature_diff), ("Ours", r.maps.binary)):
-        preds = {v.name: m >= 0.5 for v, m in zip(views, maps)}
+        preds = {v.name: m >= THRESHOLD for v, m in zip(views, maps)}
         rows.append({"instance": run.instance.name, "method": method, **change_static_scores(preds, gts)})
     return rows
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from splatkit.cameras import Camera
 from splatkit.errors import ConfigError
+from splatkit.eval import THRESHOLD
 from splatkit.export import colormap_rgb
 from splatkit.gaussians import Gaussians
 
@@ -63,7 +64,7 @@ def render_change_view(change_model: Gaussians, camera: Camera, reference: Gauss
 
     rgb, _, _ = render_views(change_model, [camera], backend=backend)
     maps = render_masks(change_model, [camera], reference=reference, backend=backend)
-    return ChangeView(rgb[0].astype(np.float32), maps.change[0], maps.binary[0] >= 0.5)
+    return ChangeView(rgb[0].astype(np.float32), maps.change[0], maps.binary[0] >= THRESHOLD)
 
 
 def change_overlay(rgb: np.ndarray, change: np.ndarray, cmap: str = "inferno") -> np.ndarray:

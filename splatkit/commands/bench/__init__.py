@@ -34,15 +34,6 @@ def _benchmarks() -> dict[str, ModuleType]:
         module = importlib.import_module(f"{__name__}.{info.name}")
         if all(hasattr(module, a) for a in _HOOKS):
             found[info.name] = module
-    # Transitional, removed once every splatkit.bench module is converted: a library module that still
-    # carries its own DESCRIPTION / add_arguments / run (and has no module here) is registered as before.
-    import splatkit.bench
-
-    for info in pkgutil.iter_modules(splatkit.bench.__path__):
-        if info.name not in found:
-            module = importlib.import_module(f"splatkit.bench.{info.name}")
-            if all(hasattr(module, a) for a in _HOOKS):
-                found[info.name] = module
     return found
 
 

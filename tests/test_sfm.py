@@ -155,6 +155,7 @@ def test_detect_on_raw_photo_folders_at_the_default_registration(same_camera_fol
         == "auto"
 
 
+@pytest.mark.filterwarnings("ignore:.*no gt mask")
 def test_detect_rejects_mixed_sizes_before_training(raw_capture, tmp_path):
     """One inference photo from another camera (another size) is named before any training starts."""
     import splatkit

@@ -10,7 +10,7 @@ import pandas as pd
 
 from splatkit.eval import THRESHOLD
 from splatkit.notebook.runs import Run
-from splatkit.notebook.settings import Settings
+from splatkit.notebook.settings import Settings, shown
 
 
 def error_overlay(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -181,5 +181,5 @@ def save_figure(fig, s: Settings, suffix: str = "") -> Path:
     tmp = path.with_name(f".{path.stem}.tmp.png")
     fig.savefig(tmp, dpi=130, bbox_inches="tight")
     os.replace(tmp, path)
-    print(f"figure: {path}")
+    print(f"figure: {shown(path)}")
     return path

@@ -105,7 +105,7 @@ def repo_root(start: str | os.PathLike | None = None) -> Path:
     for d in (here, *here.parents):
         if (d / "pyproject.toml").is_file() and (d / "splatkit").is_dir():
             return d
-    return Path(__file__).resolve().parent.parent
+    return Path(__file__).resolve().parents[2]  # splatkit/notebook/settings.py -> the checkout
 
 
 def is_smoke(env: dict | None = None) -> bool:
@@ -215,22 +215,31 @@ def _suite_runs(value: str | None, repo: Path) -> Path | None:
     return None
 
 
+def shown(path: Path) -> Path:
+    """``path`` as printed in notebook output: relative to the repository root when inside it, so an executed
+    notebook does not record the machine it ran on."""
+    try:
+        return Path(path).resolve().relative_to(repo_root())
+    except ValueError:
+        return Path(path)
+
+
 def print_banner(s: Settings, reproduces: str) -> None:
     """Print which dataset and mode the notebook uses (the first lines of its output)."""
     c = s.config
     mode = "SMOKE (SPLATKIT_SMOKE=1: tiny data, few iterations; numbers are not meaningful)" if s.smoke else "full"
     lines = [
         f"splatkit notebook {s.name}: reproduces {reproduces}",
-        f"dataset : {s.dataset}  [{s.root}]",
+        f"dataset : {s.dataset}  [{shown(s.root)}]",
         f"mode    : {mode}",
         f"iters   : reference {c.ref_iterations}, change {c.change_iterations}, augmentation {c.aug_iterations}"
         f" (paper: {', '.join(map(str, PAPER_ITERATIONS))}); features {c.features}",
-        f"runs    : {s.runs}   figures: {s.figures}",
+        f"runs    : {shown(s.runs)}   figures: {shown(s.figures)}",
     ]
     if not s.smoke:
         lines.insert(4, f"images  : downscale {s.downscale:g}; Gaussian budget {c.max_gaussians}")
     if s.suite_runs:
-        lines.append(f"seeded  : stage caches of {s.suite_runs} (SPLATKIT_SUITE_RUNS)")
+        lines.append(f"seeded  : stage caches of {shown(s.suite_runs)} (SPLATKIT_SUITE_RUNS)")
     width = max(map(len, lines))
     print("=" * width, *lines, "=" * width, sep="\n")
 

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from splatkit.batching.tables import lighting_loss, paper_table, suite_table
+from splatkit.batching.tables import lighting_loss, paper_table, suite_markdown, suite_table
 
 
 def summary(scene, instance, fd, ours):
@@ -25,6 +25,20 @@ def test_tables_average_and_lighting_loss():
     # Feature Diff: Instance_1 mean 0.3, Instance_2 mean 0.2 -> 33.3% loss; ours 0.5 -> 0.45: 10%.
     assert loss.loc["Feature Diff", "d_miou_pct"] == pytest.approx(100 / 3)
     assert loss.loc["Change-3DGS", "d_miou_pct"] == pytest.approx(10.0)
+    assert lighting_loss(long, "harsh").empty and "harsh relighting" not in suite_markdown(long)
+
+
+def test_harsh_instances_get_their_own_loss_table():
+    long = suite_table([summary("A", "Instance_1", 0.2, 0.4), summary("A", "Instance_2", 0.1, 0.3),
+                        summary("A", "Instance_3", 0.05, 0.3)])
+    harsh = lighting_loss(long, "harsh").set_index("method")
+    assert harsh.loc["Feature Diff", "d_miou_pct"] == pytest.approx(75.0)
+    assert harsh.loc["Change-3DGS", "d_miou_pct"] == pytest.approx(25.0)
+    md = suite_markdown(long)
+    assert "different lighting (Instance_2 vs Instance_1" in md and "harsh relighting (Instance_3 vs Instance_1" in md
+    assert paper_table(long).loc[("Average", "Instance_3"), ("Feature Diff", "miou")] == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="mild, harsh"):
+        lighting_loss(long, "dusk")
 
 
 def test_tabulate_only_writes_the_suite_files(tiny_suite, tmp_path, capsys):

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from splatkit.batching.ray_runner import run_tasks
-from splatkit.batching.tables import lighting_loss, paper_table, suite_table, write_suite_tables
+from splatkit.batching.tables import lighting_losses, paper_table, suite_table, write_suite_tables
 from splatkit.batching.tasks import Task, TaskResult, make_tasks
 from splatkit.change.config import DetectConfig
 from splatkit.errors import ConfigError
@@ -58,8 +58,8 @@ class BatchResult:
 
     @property
     def loss(self) -> pd.DataFrame:
-        """Relative loss of Instance_2 against Instance_1 per method, %."""
-        return lighting_loss(self.long) if not self.long.empty else pd.DataFrame()
+        """Relative loss (%) of each lighting instance against Instance_1, per method and lighting."""
+        return lighting_losses(self.long) if not self.long.empty else pd.DataFrame()
 
 
 def summaries_of(results: list[TaskResult]) -> list[dict]:

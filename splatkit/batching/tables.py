@@ -1,7 +1,8 @@
 """The suite tables of a batch: per instance, per scene, per lighting instance, in the paper's layout (Table 3).
 
 ``suite_long.csv`` (one row per instance and method), ``suite.md`` (the paper's table and the relative
-loss of Instance_2, different lighting, against Instance_1) and ``suite.json`` (both, with stage
+loss of each lighting instance against Instance_1: Instance_2, different lighting, and Instance_3, harsh
+relighting, where the suite has it) and ``suite.json`` (both, with stage
 seconds and provenance).
 """
 
@@ -42,16 +43,63 @@ def paper_table(long: pd.DataFrame) -> pd.DataFrame:
     return pd.concat([wide, pd.DataFrame(means)])
 
 
-def lighting_loss(long: pd.DataFrame) -> pd.DataFrame:
-    """Relative mIoU / F1 loss (%) of Instance_2 against Instance_1, per method (the paper's robustness table)."""
-    avg = long.groupby(["method", "instance"])[["miou", "mf1"]].mean().unstack("instance")
-    if ("miou", "Instance_1") not in avg or ("miou", "Instance_2") not in avg:
-        return pd.DataFrame()
-    out = pd.DataFrame({
-        f"d_{k}_pct": 100 * (avg[(k, "Instance_1")] - avg[(k, "Instance_2")]) / avg[(k, "Instance_1")]
-        for k in ("miou", "mf1")
-    })
-    return out.reset_index()
+#: Lighting of each instance of the synthetic suite against its inference capture: Instance_2 is
+#: PASLCD's different lighting (mild), Instance_3 the harsh relighting of ``splatkit synth --lighting harsh``.
+LIGHTING = {"Instance_1": "same", "Instance_2": "mild", "Instance_3": "harsh"}
+LIGHTING_TITLES = {"mild": "different lighting (Instance_2 vs Instance_1, %)",
+                   "harsh": "harsh relighting (Instance_3 vs Instance_1, %)"}
+
+
+def lighting_losses(long: pd.DataFrame, metrics: tuple[str, ...] = ("miou", "mf1")) -> pd.DataFrame:
+    """Per method and lighting: the mean score and its relative loss (%) against the same-lighting instance.
+
+    Only scenes that have both the instance and Instance_1 count, so each loss compares like with like.
+
+    Parameters
+    ----------
+    long : DataFrame
+        One row per (scene, instance, method) with the ``metrics`` columns (``suite_long.csv``).
+    metrics : tuple of str
+        Score columns.
+
+    Returns
+    -------
+    DataFrame
+        Columns ``method``, ``lighting`` (same / mild / harsh), ``scenes`` (how many scenes have both
+        this instance and Instance_1), each metric's mean over those scenes and ``d_<metric>_pct``,
+        ``100 (same - other) / same`` over the same scenes (0 for ``same``).
+    """
+    rows = []
+    for (method, instance), group in long[long["instance"].isin(LIGHTING)].groupby(["method", "instance"]):
+        same = long[(long["method"] == method) & (long["instance"] == "Instance_1")].set_index("scene")
+        other = group.set_index("scene")
+        scenes = sorted(set(same.index) & set(other.index))
+        if not scenes:
+            continue
+        row: dict[str, object] = {"method": method, "lighting": LIGHTING[instance], "scenes": len(scenes)}
+        for k in metrics:
+            base, value = float(same.loc[scenes, k].mean()), float(other.loc[scenes, k].mean())
+            row[k] = value
+            row[f"d_{k}_pct"] = 100 * (base - value) / base if base > 0 else float("nan")
+        rows.append(row)
+    order = {v: i for i, v in enumerate(LIGHTING.values())}
+    out = pd.DataFrame(rows)
+    return out.sort_values(["method", "lighting"], key=lambda c: c.map(order) if c.name == "lighting" else c,
+                           ignore_index=True) if not out.empty else out
+
+
+def lighting_loss(long: pd.DataFrame, lighting: str = "mild") -> pd.DataFrame:
+    """Relative mIoU / F1 loss (%) of one lighting against Instance_1, per method (the paper's robustness table).
+
+    ``lighting="mild"`` is Instance_2 (PASLCD's different lighting), ``"harsh"`` Instance_3. Columns
+    ``method``, ``d_miou_pct``, ``d_mf1_pct``; empty when the suite lacks either instance.
+    """
+    if lighting not in LIGHTING_TITLES:
+        raise ValueError(f"lighting must be one of {', '.join(LIGHTING_TITLES)}, got {lighting!r}")
+    table = lighting_losses(long)
+    if table.empty:
+        return table
+    return table[table["lighting"] == lighting][["method", "d_miou_pct", "d_mf1_pct"]].reset_index(drop=True)
 
 
 def flat_columns(table: pd.DataFrame) -> pd.DataFrame:
@@ -66,10 +114,10 @@ def suite_markdown(long: pd.DataFrame) -> str:
     from splatkit.eval import to_markdown
 
     md = "## mIoU / F1 per scene and instance\n\n" + to_markdown(flat_columns(paper_table(long)).round(3))
-    loss = lighting_loss(long)
-    if not loss.empty:
-        md += "\n\n## Relative loss under different lighting (Instance_2 vs Instance_1, %)\n\n" + to_markdown(
-            loss.round(1))
+    for lighting, title in LIGHTING_TITLES.items():
+        loss = lighting_loss(long, lighting)
+        if not loss.empty:
+            md += f"\n\n## Relative loss under {title}\n\n" + to_markdown(loss.round(1))
     return md
 
 
@@ -104,11 +152,11 @@ def write_suite_tables(summaries: list[dict], out: str | os.PathLike, *, root: s
               "stage_seconds": {s["instance"]: s.get("stage_seconds") for s in summaries},
               "failed": failed or {}, "provenance": prov}
     if not long.empty:
-        result["lighting_loss"] = lighting_loss(long).to_dict(orient="records")
+        result["lighting_loss"] = lighting_losses(long).to_dict(orient="records")
         write_text_atomic(out / "suite.md", suite_markdown(long) + "\n")
     write_json_atomic(out / "suite.json", result)
     return result
 
 
-__all__ = ["suite_table", "paper_table", "lighting_loss", "flat_columns", "suite_markdown", "write_suite_tables",
-           "split_name", "METRICS"]
+__all__ = ["suite_table", "paper_table", "lighting_loss", "lighting_losses", "LIGHTING", "flat_columns",
+           "suite_markdown", "write_suite_tables", "split_name", "METRICS"]

@@ -14,44 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 
-#: Lighting of each instance of the synthetic suite, against its inference capture.
-LIGHTING = {"Instance_1": "same", "Instance_2": "mild", "Instance_3": "harsh"}
-
-
-def lighting_losses(long: pd.DataFrame, metrics: tuple[str, ...] = ("miou", "mf1")) -> pd.DataFrame:
-    """Per method and lighting: the mean score and its relative loss (%) against the same-lighting instance.
-
-    Parameters
-    ----------
-    long : DataFrame
-        One row per (scene, instance, method) with the ``metrics`` columns (``suite_long.csv``).
-    metrics : tuple of str
-        Score columns.
-
-    Returns
-    -------
-    DataFrame
-        Columns ``method``, ``lighting`` (same / mild / harsh), ``scenes`` (how many scenes have both
-        this instance and Instance_1), each metric's mean over those scenes and ``d_<metric>_pct``,
-        ``100 (same - other) / same`` over the same scenes (0 for ``same``).
-    """
-    rows = []
-    for (method, instance), group in long[long["instance"].isin(LIGHTING)].groupby(["method", "instance"]):
-        same = long[(long["method"] == method) & (long["instance"] == "Instance_1")].set_index("scene")
-        other = group.set_index("scene")
-        scenes = sorted(set(same.index) & set(other.index))
-        if not scenes:
-            continue
-        row: dict[str, object] = {"method": method, "lighting": LIGHTING[instance], "scenes": len(scenes)}
-        for k in metrics:
-            base, value = float(same.loc[scenes, k].mean()), float(other.loc[scenes, k].mean())
-            row[k] = round(value, 4)
-            row[f"d_{k}_pct"] = round(100 * (base - value) / base, 1) if base > 0 else float("nan")
-        rows.append(row)
-    order = {v: i for i, v in enumerate(LIGHTING.values())}
-    out = pd.DataFrame(rows)
-    return out.sort_values(["method", "lighting"], key=lambda c: c.map(order) if c.name == "lighting" else c,
-                           ignore_index=True) if not out.empty else out
+from splatkit.batching.tables import LIGHTING, lighting_losses
 
 
 def long_of(path: str | Path) -> pd.DataFrame:

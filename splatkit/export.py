@@ -22,11 +22,8 @@ Colour maps are applied to ``clip(c̃, 0, 1)``.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -40,28 +37,18 @@ from splatkit.change_instances import (
 )
 from splatkit.eval import THRESHOLD
 from splatkit.gaussians import Gaussians, rgb_to_sh
+from splatkit.io import atomic_output
 
 #: Unchanged Gaussians of a heatmap splat keep this fraction of their opacity.
 HEATMAP_DIM = 0.25
 
 
 # --------------------------------------------------------------------------- file helpers
-@contextlib.contextmanager
-def _atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` (same suffix, for writers that infer the format);
-    rename it onto ``path`` when the block succeeds, remove it otherwise."""
+def _atomic_path(path: str | os.PathLike):
+    """:func:`splatkit.io.atomic_output` through a hidden temporary name with ``path``'s suffix (for
+    writers that infer the format from it)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    tmp.chmod(0o644)  # mkstemp makes 0600; exports are meant to be shared
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
+    return atomic_output(path, path.with_name(f".{path.stem}.tmp{path.suffix}"))
 
 
 def colormap_rgb(values: np.ndarray, cmap: str = "inferno") -> np.ndarray:

@@ -1,9 +1,9 @@
 """Hard stops: SIGTERM and SIGKILL of a running ``splatkit detect``, and the run-folder lock.
 
 A stopped run resumes from its finished stages (``RUN/cache``) and ends with the same masks and
-metrics as an uninterrupted run. The run here is the tiny synthetic scene at a few iterations, so
-the whole file stays near a minute; ``KILL_POINTS`` are the stage files after which a run is killed
-(a longer manual search kills at random moments: see ``docs/RELIABILITY.md``).
+metrics as an uninterrupted run. The run here is the tiny synthetic scene at a few iterations. The
+SIGKILLs go to commands forked from a server that imported splatkit once (``tests/killable.py``), so
+the many restarts cost the work resumed, not the imports; SIGTERM goes to the real ``splatkit`` process.
 """
 
 from __future__ import annotations
@@ -11,46 +11,54 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import random
 import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from killable import Server
 
 from splatkit.errors import InputError, RunLockedError
 from splatkit.runlock import read_holder, run_lock
 
-#: Stage files of ``RUN/cache`` after whose appearance a run is SIGKILLed (then resumed).
-KILL_POINTS = ("candidates.json",)
+
+@dataclass(frozen=True)
+class Kill:
+    """A moment to SIGKILL a run at: in the middle of writing ``file`` (``when="write"``: half of it in its
+    temporary file, not renamed), or ``delay`` seconds after ``file`` appeared (``when="after"``: inside the
+    next stage's work, at a seeded random delay)."""
+
+    when: str
+    file: str
+    delay: float = 0.0
+
+
+_delays = random.Random(25)
+#: The SIGKILL moments of one run, in the order the run reaches them; each kill is resumed by the next
+#: start: the stage models and candidate masks of ``RUN/cache`` and a stage stamp mid-write, every stage
+#: after the first mid-work, and the outputs (a mask, the change-coloured model, the metrics) mid-write.
+KILL_POINTS = (
+    Kill("write", "reference.ply"), Kill("write", "reference.json"),
+    Kill("after", "reference.json", _delays.uniform(0.0, 0.4)),
+    Kill("write", "inference_masks.npz"), Kill("write", "candidates.json"),
+    Kill("after", "candidates.json", _delays.uniform(0.0, 0.4)),
+    Kill("write", "change.ply"),
+    Kill("after", "change.json", _delays.uniform(0.0, 0.4)),
+    Kill("write", "augmented.ply"),
+    Kill("write", "test_002.png"), Kill("write", "change_3dgs.ply"), Kill("write", "metrics.json"),
+)
 #: The run is first stopped with SIGTERM once this stage file exists (after the reference stage).
 TERM_POINT = "reference.json"
 DETECT_OPTIONS = ["--ref-iters", "20", "--change-iters", "10", "--aug-iters", "10", "--downscale", "2", "--quiet"]
 RESUME_MESSAGE = "interrupted; run the same command again to resume (finished stages are kept in"
 
 
-def _detect_command(instance: Path, out: Path) -> list[str]:
-    return [sys.executable, "-m", "splatkit.cli", "detect", str(instance), "--out", str(out), *DETECT_OPTIONS]
-
-
-def _run(instance: Path, out: Path) -> subprocess.CompletedProcess:
-    done = subprocess.run(_detect_command(instance, out), capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
-    return done
-
-
-def _start_and_signal(instance: Path, out: Path, stage_file: str, signum: int) -> subprocess.CompletedProcess:
-    """Start a run, send ``signum`` once ``out/cache/stage_file`` exists; the finished process."""
-    proc = subprocess.Popen(_detect_command(instance, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    target = out / "cache" / stage_file
-    deadline = time.monotonic() + 600
-    while not target.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert proc.poll() is None, f"the run ended before {stage_file} could be signalled: {proc.stderr.read()[-2000:]}"
-    proc.send_signal(signum)
-    stdout, stderr = proc.communicate(timeout=120)
-    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+def _detect_args(instance: Path, out: Path) -> list[str]:
+    return ["detect", str(instance), "--out", str(out), *DETECT_OPTIONS]
 
 
 def _outputs(run: Path) -> dict:
@@ -60,33 +68,83 @@ def _outputs(run: Path) -> dict:
     return {"masks": masks, "methods": json.loads((run / "metrics.json").read_text())["methods"]}
 
 
+def _ended(pid: int) -> bool:
+    """Whether the server's child ``pid`` has exited (a zombie until the server waits for it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+def _wait_for(path: Path, pid: int, log: Path, what: str) -> None:
+    deadline = time.monotonic() + 300
+    while not path.exists():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        if _ended(pid):
+            pytest.fail(f"the run ended before {what}: {log.read_text()[-2000:]}")
+        time.sleep(0.01)
+
+
 @pytest.fixture(scope="module")
 def instance(tiny_suite) -> Path:
     return tiny_suite / "Tiny" / "Instance_1"
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(instance, tmp_path_factory) -> dict:
+def server():
+    s = Server()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(instance, server, tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("uninterrupted") / "run"
-    _run(instance, out)
+    log = out.parent / "log.txt"
+    assert server.run(_detect_args(instance, out), log) == 0, log.read_text()[-2000:]
     return _outputs(out)
 
 
-def test_stopped_and_killed_run_resumes_to_the_same_outputs(instance, uninterrupted, tmp_path):
-    """SIGTERM after the first stage (clean stop, resume message, no native dump), SIGKILL at each of
-    ``KILL_POINTS`` after that, then one more run: masks and metrics equal the uninterrupted run's."""
+def test_stopped_run_exits_cleanly_with_the_resume_message(instance, tmp_path):
+    """SIGTERM to the real ``splatkit detect`` process after the first stage: exit 143, the resume message, no
+    native stack dump (pycolmap's glog handler) and no traceback; the run then resumes to the end."""
     out = tmp_path / "run"
-    stopped = _start_and_signal(instance, out, TERM_POINT, signal.SIGTERM)
-    assert stopped.returncode == 128 + signal.SIGTERM, stopped.stderr[-2000:]
-    assert RESUME_MESSAGE in stopped.stderr and str(out) in stopped.stderr
-    assert "stack trace" not in stopped.stderr and "*** SIGTERM" not in stopped.stderr  # glog's native dump
-    assert "Traceback" not in stopped.stderr
-    for stage_file in KILL_POINTS:
-        killed = _start_and_signal(instance, out, stage_file, signal.SIGKILL)
-        assert killed.returncode == -signal.SIGKILL
-    _run(instance, out)
+    command = [sys.executable, "-m", "splatkit.cli", *_detect_args(instance, out)]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    target = out / "cache" / TERM_POINT
+    deadline = time.monotonic() + 300
+    while not target.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert proc.poll() is None, f"the run ended before {TERM_POINT}: {proc.stderr.read()[-2000:]}"
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, stderr[-2000:]
+    assert RESUME_MESSAGE in stderr and str(out) in stderr
+    assert "stack trace" not in stderr and "*** SIGTERM" not in stderr  # glog's native dump
+    assert "Traceback" not in stderr
+
+
+def test_run_killed_at_every_stage_and_write_resumes_to_the_same_outputs(instance, server, uninterrupted, tmp_path):
+    """SIGKILL at each of ``KILL_POINTS`` in turn, each kill resumed by the next start, then one more run: the
+    masks and metrics equal the uninterrupted run's, and no half-written file was read or left behind."""
+    out = tmp_path / "run"
+    for i, point in enumerate(KILL_POINTS):
+        log, marker = tmp_path / f"kill_{i}.log", tmp_path / f"kill_{i}.marker"
+        if point.when == "write":
+            pid = server.start(_detect_args(instance, out), log, hold=point.file, marker=marker)
+            _wait_for(marker, pid, log, f"the write of {point.file}")
+            partial = Path(marker.read_text())
+            assert partial.is_file() and not partial.with_name(point.file).exists(), \
+                f"{point.file}: the partial write should sit in {partial.name} only"
+        else:
+            pid = server.start(_detect_args(instance, out), log)
+            _wait_for(out / "cache" / point.file, pid, log, point.file)
+            time.sleep(point.delay)
+        assert server.kill(pid) == -signal.SIGKILL, f"{point} did not kill the run: {log.read_text()[-2000:]}"
+    log = tmp_path / "final.log"
+    assert server.run(_detect_args(instance, out), log) == 0, log.read_text()[-2000:]
     assert _outputs(out) == uninterrupted
-    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")], "a half-written stage file was left behind"
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name], "a half-written file was left behind"
 
 
 # --------------------------------------------------------------------------------------------------- lock

@@ -1,14 +1,16 @@
 """Dataset statistics of a PASLCD-layout root: the paper's supplementary figure and a table.
 
 (a) per-image changed-area histogram, indoor and outdoor stacked; (b) change-type distribution
-(add / remove / move-swap, structural vs surface). Areas come from the ``gt_mask`` files, so they
-work on the real PASLCD; change types need the synthetic suite's ``scene.json``.
+(add / remove / move-swap, structural vs surface); (c) how far each instance's reference lighting is
+from its inference capture's (same / mild / harsh: dominant-light angle, colour temperature, ambient
+ratio). Areas come from the ``gt_mask`` files, so they work on the real PASLCD; change types and
+lighting need the synthetic suite's ``scene.json``.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
 
@@ -26,6 +28,10 @@ PASLCD_ENVIRONMENT = {
 }
 GROUPS = ("add", "remove", "move")
 GROUP_LABELS = {"add": "Add", "remove": "Remove", "move": "Move/Swap"}
+#: Columns of :attr:`DatasetStats.lighting`.
+LIGHTING_COLUMNS = ["scene", "instance", "lighting", "angle_deg", "temperature", "ambient_ratio"]
+#: ``scene.json`` ``lighting_difference`` fields, in the order of the last three columns.
+LIGHTING_FIELDS = ("dominant_angle_deg", "temperature", "ambient_ratio")
 #: Fields of each ``scene.json`` change that the statistics read.
 CHANGE_FIELDS = ("type", "group", "category")
 
@@ -40,10 +46,15 @@ class DatasetStats:
         One row per gt mask: ``scene, instance, environment, image, changed_pct`` (percent).
     changes : pandas.DataFrame
         One row per change (per scene, not per instance): ``scene, environment, type, group, category``.
+    lighting : pandas.DataFrame
+        One row per instance whose ``scene.json`` records its lighting: ``scene, instance, lighting``
+        (none / mild / harsh), ``angle_deg`` (between the dominant lights), ``temperature`` (absolute
+        difference of colour temperature) and ``ambient_ratio`` (brighter over darker ambient, >= 1).
     """
 
     images: pd.DataFrame
     changes: pd.DataFrame
+    lighting: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=LIGHTING_COLUMNS))
 
 
 def read_scene_json(path) -> dict:
@@ -84,7 +95,7 @@ def read_scene_json(path) -> dict:
 
 def collect_stats(root) -> DatasetStats:
     """Read every ``gt_mask`` (and ``scene.json`` where present) under ``root``."""
-    rows, change_rows, seen = [], [], set()
+    rows, change_rows, light_rows, seen = [], [], [], set()
     for inst in iter_instance_dirs(root):
         scene = inst.parent.name
         meta_path = inst / "scene.json"
@@ -93,14 +104,37 @@ def collect_stats(root) -> DatasetStats:
         for p in sorted((inst / "gt_mask").glob("*")):
             if p.suffix.lower() in IMAGE_EXTENSIONS:
                 rows.append((scene, inst.name, env, p.name, 100.0 * float(load_mask(p).mean())))
-        if meta.get("changes") and scene not in seen:  # both instances share the changes
+        difference = meta.get("lighting_difference")
+        if isinstance(difference, dict) and all(_is_number(difference.get(k)) for k in LIGHTING_FIELDS):
+            light_rows.append((scene, inst.name, str(meta.get("lighting_change", "unknown")),
+                               *(float(difference[k]) for k in LIGHTING_FIELDS)))
+        if meta.get("changes") and scene not in seen:  # the instances share the changes
             seen.add(scene)
             change_rows += [(scene, env, c["type"], c["group"], c["category"]) for c in meta["changes"]]
     if not rows:
         raise MissingInputError(f"{root}: no gt_mask images found; each instance needs a gt_mask/ folder")
     images = pd.DataFrame(rows, columns=["scene", "instance", "environment", "image", "changed_pct"])
     changes = pd.DataFrame(change_rows, columns=["scene", "environment", "type", "group", "category"])
-    return DatasetStats(images, changes)
+    return DatasetStats(images, changes, pd.DataFrame(light_rows, columns=LIGHTING_COLUMNS))
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value))
+
+
+def lighting_summary(stats: DatasetStats) -> pd.DataFrame:
+    """Per lighting class (none / mild / harsh): instances, mean and range of the angle, mean temperature
+    difference, mean and range of the ambient ratio."""
+    light = stats.lighting
+    if light.empty:
+        return pd.DataFrame()
+    g = light.groupby("lighting", sort=False)
+    return pd.DataFrame({
+        "instances": g.size(), "angle_mean": g["angle_deg"].mean(), "angle_min": g["angle_deg"].min(),
+        "angle_max": g["angle_deg"].max(), "temperature_mean": g["temperature"].mean(),
+        "ambient_mean": g["ambient_ratio"].mean(), "ambient_min": g["ambient_ratio"].min(),
+        "ambient_max": g["ambient_ratio"].max(),
+    })
 
 
 def type_table(stats: DatasetStats) -> pd.DataFrame:
@@ -181,6 +215,24 @@ def plot_change_types(stats: DatasetStats, path) -> Path:
     return _save(fig, path)
 
 
+def plot_lighting(stats: DatasetStats, path) -> Path:
+    """Each instance's lighting change as a point (dominant-light angle, ambient ratio), by class, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=150)
+    for name, group in stats.lighting.groupby("lighting", sort=False):
+        ax.scatter(group["angle_deg"], group["ambient_ratio"], label=str(name), s=28, alpha=0.8)
+    ax.set(xlabel="Dominant-light angle (degrees)", ylabel="Ambient ratio (brighter / darker)",
+           title="Lighting change, reference vs inference")
+    ax.grid(True, ls="--", alpha=0.5)
+    ax.legend(title="lighting")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path) -> Path:
     import matplotlib.pyplot as plt
 
@@ -210,11 +262,19 @@ def markdown_report(stats: DatasetStats) -> str:
         for g in GROUPS
     ]
     lines.append(f"| total | {types['structural'].sum()} | {types['surface'].sum()} | {total} changes |")
+    light = lighting_summary(stats)
+    if not light.empty:
+        lines += ["", "| lighting | instances | angle (deg) | temperature difference | ambient ratio |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {name} | {int(r.instances)} | {r.angle_mean:.1f} ({r.angle_min:.1f}-{r.angle_max:.1f}) | "
+                  f"{r.temperature_mean:.3f} | {r.ambient_mean:.2f} ({r.ambient_min:.2f}-{r.ambient_max:.2f}) |"
+                  for name, r in light.iterrows()]
     return "\n".join(lines) + "\n"
 
 
 def write_report(root, out_dir, *, prefix: str = "dataset_stats") -> dict[str, Path]:
-    """Write ``<prefix>_area.png``, ``<prefix>_types.png``, ``<prefix>_images.csv`` and ``<prefix>.md``."""
+    """Write ``<prefix>_area.png``, ``<prefix>_types.png``, ``<prefix>_images.csv`` and ``<prefix>.md``, and
+    ``<prefix>_lighting.png`` where the instances record their lighting (the synthetic suite)."""
     stats = collect_stats(root)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -224,6 +284,8 @@ def write_report(root, out_dir, *, prefix: str = "dataset_stats") -> dict[str, P
         "csv": out / f"{prefix}_images.csv",
         "markdown": out / f"{prefix}.md",
     }
+    if not stats.lighting.empty:
+        paths["lighting"] = plot_lighting(stats, out / f"{prefix}_lighting.png")
     stats.images.to_csv(paths["csv"], index=False, float_format="%.4f")
     paths["markdown"].write_text(markdown_report(stats))
     return paths

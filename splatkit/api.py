@@ -122,6 +122,7 @@ def detect(source: str | os.PathLike, inf_dir: str | os.PathLike | None = None, 
         Bad input or options (missing folders, images the pipeline cannot take, another process on
         ``out``): raised before any training starts, naming the file or option.
     """
+    from splatkit.change.stages import config_extractor
     from splatkit.report import write_outputs
     from splatkit.runlock import run_lock
 
@@ -133,6 +134,7 @@ def detect(source: str | os.PathLike, inf_dir: str | os.PathLike | None = None, 
     if not source.is_dir():
         what = "reference photo folder" if inf_dir is not None else "instance folder"
         raise MissingInputError(f"{what} not found: {source}")
+    config_extractor(config)  # finds the extractor's weights: a missing file fails here, not after the reference
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
         if inf_dir is not None:

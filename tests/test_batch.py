@@ -12,7 +12,7 @@ from splatkit.batching.tasks import FAULT_ENV, find_instances, injected_faults
 from splatkit.change import DetectConfig
 from splatkit.errors import ConfigError, InputError
 
-FAST = DetectConfig(ref_iterations=40, change_iterations=20, aug_iterations=10)
+FAST = DetectConfig(ref_iterations=40, change_iterations=20, aug_iterations=10, feature_size=224)
 NAMES = ["Tiny/Instance_1", "Tiny2/Instance_1"]
 
 
@@ -91,7 +91,7 @@ def test_another_configuration_is_not_read_as_finished(suite2, sequential, tmp_p
     shutil.copytree(seq_out / NAMES[0], tmp_path / NAMES[0])
     monkeypatch.setenv(FAULT_ENV, "*:always")  # a rerun would fail at once: shows it was attempted
     result = batch(suite2, out=tmp_path, config=DetectConfig(ref_iterations=41, change_iterations=20,
-                                                             aug_iterations=10),
+                                                             aug_iterations=10, feature_size=224),
                    instances="Tiny/*", ray="none", retries=0, progress=False)
     assert result.results[0].status == "failed"
 
@@ -101,7 +101,7 @@ def test_cli_reads_the_finished_runs(tiny_suite, sequential, capsys):
 
     seq_out, _ = sequential
     code = main(["batch", str(tiny_suite), "--out", str(seq_out), "--ray", "none", "--ref-iters", "40",
-                 "--change-iters", "20", "--aug-iters", "10", "--quiet"])
+                 "--change-iters", "20", "--aug-iters", "10", "--feature-size", "224", "--quiet"])
     assert code == 0
     assert "mIoU / F1 per scene and instance" in capsys.readouterr().out
 

@@ -14,7 +14,7 @@ from splatkit.errors import MissingInputError
 @pytest.fixture(scope="module")
 def bench(tiny_suite, tmp_path_factory):
     out = tmp_path_factory.mktemp("bench_detect")
-    config = DetectConfig(ref_iterations=30, change_iterations=20, aug_iterations=10)
+    config = DetectConfig(ref_iterations=30, change_iterations=20, aug_iterations=10, feature_size=224)
     run_dir = out / "runs" / "Tiny_Instance_1"
     run_dir.mkdir(parents=True)
     (run_dir / "stale.txt").write_text("from an earlier run")

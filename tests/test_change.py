@@ -126,7 +126,8 @@ def test_external_empty_masks_still_produce_outputs(instance, tmp_path):
     h, w = instance.inference[0].camera.height, instance.inference[0].camera.width
     for v in instance.inference:
         Image.fromarray(np.zeros((h, w), np.uint8)).save(masks / f"{v.name.rsplit('.', 1)[0]}.png")
-    cfg = replace(FAST, ref_iterations=50, change_iterations=30, aug_iterations=0, masks=f"external:{masks}")
+    cfg = replace(FAST, ref_iterations=50, change_iterations=30, aug_iterations=0, masks=f"external:{masks}",
+                  feature_size=224)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = Pipeline(instance, tmp_path / "run", cfg, progress=False).run()
@@ -137,7 +138,7 @@ def test_external_empty_masks_still_produce_outputs(instance, tmp_path):
 def test_detect_cli(tiny_suite, tmp_path, capsys):
     out = tmp_path / "cli_run"
     code = main(["detect", str(tiny_suite / "Tiny" / "Instance_1"), "--out", str(out), "--ref-iters", "30",
-                 "--change-iters", "20", "--aug-iters", "10", "--quiet"])
+                 "--change-iters", "20", "--aug-iters", "10", "--feature-size", "224", "--quiet"])
     assert code == 0
     printed = capsys.readouterr().out
     assert "Change-3DGS" in printed and "miou" in printed

@@ -50,8 +50,9 @@ def test_detect_options_reach_the_config(tmp_path):
 
     assert parsed() == DetectConfig()
     cfg = parsed("--ref-iters", "12", "--change-iterations", "7", "--no-aug", "--no-alpha", "--sh-degree-change", "2",
-                 "--downscale", "2", "--max-gaussians", "none", "--camera-sharing", "single")
+                 "--downscale", "2", "--max-gaussians", "none", "--camera-sharing", "single", "--feature-size", "224")
     assert (cfg.ref_iterations, cfg.change_iterations, cfg.augment, cfg.alpha_filter) == (12, 7, False, False)
+    assert cfg.feature_size == 224
     assert (cfg.change_sh_degree, cfg.downscale, cfg.max_gaussians) == (2, 2.0, None)
     assert cfg.registration.camera_sharing == "single"
     # defaults < --config file < flags
@@ -76,7 +77,9 @@ def test_print_config_round_trips(tmp_path, capsys):
 @pytest.mark.parametrize("flags, option", [
     (["--ref-iters", "-5"], "ref_iterations"), (["--change-iters", "0"], "change_iterations"),
     (["--max-gaussians", "0"], "max_gaussians"), (["--downscale", "0"], "downscale"),
-    (["--features", "resnet"], "features"), (["--masks", "xyz"], "masks"),
+    (["--features", "resnet"], "features"), (["--masks", "xyz"], "masks"), (["--feature-size", "8"], "feature_size"),
+    (["--features", "dinov2_vits14", "--feature-size", "230"], "multiple of 14"),
+    (["--features", "dinov2_vits14"], "huggingface-cli download facebook/dinov2-small"),
 ])
 def test_bad_options_fail_before_any_work(tiny_suite, tmp_path, capsys, flags, option):
     out = tmp_path / "run"

@@ -21,8 +21,8 @@ import splatkit.raster.numba_backend  # noqa: F401  # picks numba's threading la
 
 #: Thread counts of the compared runs (numba and torch alike).
 THREAD_COUNTS = (1, 2)
-#: The tiny iteration counts: enough to touch every stage.
-DETERMINISM_DETECT = dict(ref_iterations=40, change_iterations=20, aug_iterations=10)
+#: The tiny iteration counts (enough to touch every stage) and a quick feature input.
+DETERMINISM_DETECT = dict(ref_iterations=40, change_iterations=20, aug_iterations=10, feature_size=224)
 #: How far the float candidate maps may move with the thread count (they are in [0, 1]).
 MAP_TOLERANCE = 1e-5
 

@@ -84,3 +84,13 @@ def test_dinov2_missing_weights(tmp_path, monkeypatch):
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty_cache"))
     with pytest.raises(FileNotFoundError, match="not in the Hugging Face cache.*--weights DIR"):
         get_extractor("dinov2_vitl14")
+
+
+def test_feature_size_of_the_config_sets_the_network_input():
+    """DetectConfig.feature_size reaches the extractor: stride 16 gives a 14x14 grid at 224 (33x33 at 518)."""
+    from splatkit.change import DetectConfig
+    from splatkit.change.stages import config_extractor
+
+    extractor = config_extractor(DetectConfig(feature_size=224))
+    assert extractor.input_size == 224
+    assert extractor(torch.rand(1, 3, 40, 60)).shape == (1, 112, 14, 14)

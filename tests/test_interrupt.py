@@ -53,7 +53,8 @@ KILL_POINTS = (
 )
 #: The run is first stopped with SIGTERM once this stage file exists (after the reference stage).
 TERM_POINT = "reference.json"
-DETECT_OPTIONS = ["--ref-iters", "20", "--change-iters", "10", "--aug-iters", "10", "--downscale", "2", "--quiet"]
+DETECT_OPTIONS = ["--ref-iters", "20", "--change-iters", "10", "--aug-iters", "10", "--downscale", "2",
+                  "--feature-size", "224", "--quiet"]
 RESUME_MESSAGE = "interrupted; run the same command again to resume (finished stages are kept in"
 
 

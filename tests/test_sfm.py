@@ -140,7 +140,7 @@ def test_detect_on_raw_photo_folders_at_the_default_registration(same_camera_fol
     from splatkit.change import DetectConfig
 
     ref, inf = same_camera_folders
-    config = DetectConfig(ref_iterations=60, change_iterations=30, aug_iterations=20,
+    config = DetectConfig(ref_iterations=60, change_iterations=30, aug_iterations=20, feature_size=224,
                           registration=splatkit.RegistrationConfig(threads=2))
     result = splatkit.detect(ref, inf, out=tmp_path / "run", config=config, progress=False)
     n_inf = len(list(inf.iterdir()))

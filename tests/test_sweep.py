@@ -10,7 +10,7 @@ from splatkit.batching.sweeps import check_grid, read_grid, setting_label, setti
 from splatkit.change import DetectConfig
 from splatkit.errors import ConfigError, MissingInputError
 
-BASE = DetectConfig(ref_iterations=40, change_iterations=20, aug_iterations=0)
+BASE = DetectConfig(ref_iterations=40, change_iterations=20, aug_iterations=0, feature_size=224)
 
 
 def test_2x2_sweep_trains_the_reference_once(tiny_suite, tmp_path):

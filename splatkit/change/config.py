@@ -133,6 +133,10 @@ class DetectConfig:
         ``dinov2_vitb14``, ``dinov2_vits14`` (:func:`splatkit.features.available_extractors`).
     weights : str, optional
         Local weights file or folder of the extractor.
+    feature_size : int
+        Side of the square, in pixels, every image is resized to for the feature extractor (518, the
+        authors' DINOv2 input: a 37x37 patch grid; EfficientNet-Lite0 gives 33x33 at stride 16). Smaller
+        is faster and coarser (224: about 5x less feature work); DINOv2 needs a multiple of 14.
     augment : bool
         Stage 4 on/off (``--no-aug``).
     alpha_filter : bool
@@ -196,6 +200,7 @@ class DetectConfig:
     masks: MaskKind = "fs"
     features: str = "efficientnet_lite0"
     weights: str | None = None
+    feature_size: int = 518
     augment: bool = True
     alpha_filter: bool = True
     change_sh_degree: int = 0
@@ -226,6 +231,10 @@ class DetectConfig:
         if self.masks.startswith("external:") and not self.masks.split(":", 1)[1]:
             raise ConfigError("masks=external:DIR needs the folder of the external masks after the colon")
         _choice("features", self.features, tuple(available_extractors()))
+        _count("feature_size", self.feature_size, 32)
+        if self.features.startswith("dinov2") and self.feature_size % 14:
+            raise ConfigError(f"feature_size must be a multiple of 14 for {self.features} (its patch size); "
+                              f"got {self.feature_size}")
         _choice("init_points", self.init_points, INIT_POINTS)
         _choice("change_target", self.change_target, CHANGE_TARGETS)
         _choice("change_schedule", self.change_schedule, CHANGE_SCHEDULES)

@@ -30,6 +30,7 @@ from splatkit.change.stages import (
     ChangeMaps,
     augment,
     check_capture,
+    config_extractor,
     fit_change,
     fit_reference,
     inference_candidates,
@@ -38,12 +39,14 @@ from splatkit.change.stages import (
 )
 from splatkit.datasets.paslcd import Instance
 from splatkit.eval import THRESHOLD
+from splatkit.features import INPUT_SIZE
 from splatkit.gaussians import Gaussians
 from splatkit.masks import CandidateMasks
 
 #: Fields left out of the change stage's key: they change neither what it computes nor its random draws, or
-#: (``relight``) they reach it only through the candidate masks, whose digest is in the key.
-_NOT_IN_KEYS = ("masks", "augment", "alpha_filter", "downscale", "device", "registration", "relight")
+#: (``relight``, ``feature_size``) they reach it only through the candidate masks, whose digest is in the key.
+_NOT_IN_KEYS = ("masks", "augment", "alpha_filter", "downscale", "device", "registration", "relight",
+                "feature_size")
 
 
 @dataclass
@@ -85,10 +88,8 @@ class Pipeline:
 
     @property
     def extractor(self):
-        from splatkit.features import get_extractor
-
         if self._extractor is None:
-            self._extractor = get_extractor(self.config.features, weights=self.config.weights)
+            self._extractor = config_extractor(self.config)
         return self._extractor
 
     def _stage(self, stage, key, files, compute, load, seconds):
@@ -126,7 +127,9 @@ class Pipeline:
                             lambda: Gaussians.load_ply(c / "reference.ply"), seconds)
 
         relight = () if cfg.relight == "none" else (cfg.relight,)  # caches made without the option keep their key
-        cand_key = stage_key("candidates", ref_key, inf_fingerprint, cfg.features, cfg.weights, cfg.seed, *relight)
+        size = () if cfg.feature_size == INPUT_SIZE else (cfg.feature_size,)  # likewise
+        cand_key = stage_key("candidates", ref_key, inf_fingerprint, cfg.features, cfg.weights, cfg.seed, *relight,
+                             *size)
 
         def candidates():
             rendered, _, masks = inference_candidates(g_ref, inst, cfg, self.extractor)
@@ -152,7 +155,7 @@ class Pipeline:
 
         g_final, ref_masks = g_change, None
         if cfg.augment and cfg.aug_iterations > 0:
-            aug_key = stage_key("augment", change_key, cfg.aug_iterations, *relight)  # change_key: change_target
+            aug_key = stage_key("augment", change_key, cfg.aug_iterations, *relight, *size)  # change_key: change_target
 
             def augmented():
                 g, masks = augment(g_change, inst, targets, cfg, extractor=self.extractor, progress=self.progress)

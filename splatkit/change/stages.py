@@ -114,12 +114,16 @@ def _stack_images(views: list[View]) -> np.ndarray:
     return np.stack([v.image() for v in views])
 
 
-def compare(rendered: np.ndarray, real: np.ndarray, config: DetectConfig, extractor=None) -> CandidateMasks:
-    """Candidate masks of pose-aligned (rendered, real) image pairs, (B, H, W, 3) each."""
+def config_extractor(config: DetectConfig):
+    """The feature extractor ``config`` names (``features``, ``weights``, ``feature_size``)."""
     from splatkit.features import get_extractor
 
-    extractor = extractor or get_extractor(config.features, weights=config.weights)
-    return candidate_masks(rendered, real, extractor, seed=config.seed)
+    return get_extractor(config.features, weights=config.weights, input_size=config.feature_size)
+
+
+def compare(rendered: np.ndarray, real: np.ndarray, config: DetectConfig, extractor=None) -> CandidateMasks:
+    """Candidate masks of pose-aligned (rendered, real) image pairs, (B, H, W, 3) each."""
+    return candidate_masks(rendered, real, extractor or config_extractor(config), seed=config.seed)
 
 
 def inference_candidates(g_ref: Gaussians, instance: Instance, config: DetectConfig, extractor=None):

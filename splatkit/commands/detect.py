@@ -36,6 +36,9 @@ _METHOD_FLAGS: list[tuple[tuple[str, ...], str, dict]] = [
     (("--features",), "features", {"help": "feature extractor of M_F: efficientnet_lite0 (default), dinov2_vitl14 "
                                            "(the paper's; needs --weights), dinov2_vitb14, dinov2_vits14"}),
     (("--weights",), "weights", {"help": "local weights file or folder of the feature extractor"}),
+    (("--feature-size",), "feature_size", {"type": int, "help": "side in pixels of the square images are resized "
+                                                                "to for the extractor (default 518, the paper's; "
+                                                                "224: ~5x less feature work, coarser masks)"}),
     (("--change-sh-degree", "--sh-degree-change"), "change_sh_degree",
      {"type": int, "help": "SH degree of the change value c̃ (paper: 0)"}),
     (("--downscale",), "downscale", {"type": lambda v: v if v == "auto" else float(v),

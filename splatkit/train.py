@@ -29,11 +29,11 @@ import torch
 from tqdm.auto import tqdm
 
 from splatkit.cameras import Camera, camera_extent
+from splatkit.densify import DensifyStats, densify_and_prune, reset_opacities
 from splatkit.errors import ConfigError
-from splatkit.gaussians import Gaussians, logit
+from splatkit.gaussians import Gaussians
 from splatkit.losses import photometric_loss, psnr
 from splatkit.raster import change_stream, rasterize, resolve_backend
-from splatkit.raster.projection import quat_to_rotmat
 
 
 @dataclass
@@ -172,7 +172,7 @@ def _learning_rates(config: TrainConfig, extent: float) -> dict[str, float]:
     }
 
 
-class _Optimiser:
+class Optimiser:
     """Adam over the Gaussian tensors whose moments follow every clone, split and prune."""
 
     def __init__(self, gaussians: Gaussians, config: TrainConfig, extent: float):
@@ -225,103 +225,6 @@ class _Optimiser:
         if state:
             state["exp_avg"].zero_()
             state["exp_avg_sq"].zero_()
-
-
-class _DensifyStats:
-    def __init__(self, n: int, device: torch.device | str = "cpu"):
-        self.grad_sum = torch.zeros(n, device=device)
-        self.count = torch.zeros(n, device=device)
-        self.max_radius = torch.zeros(n, device=device)
-
-    def add(self, means2d_grad: torch.Tensor, radii: torch.Tensor, width: int, height: int) -> None:
-        # Dense updates (adding 0 / taking the max with 0 where invisible) instead of boolean
-        # indexing: the same values without the gathers and scatters.
-        visible = radii > 0
-        to_ndc = torch.tensor([width / 2.0, height / 2.0], device=means2d_grad.device)
-        ndc_norm = (means2d_grad.detach() * to_ndc).norm(dim=-1)
-        self.grad_sum += torch.where(visible, ndc_norm, 0.0)
-        self.count += visible
-        self.max_radius = torch.maximum(self.max_radius, torch.where(visible, radii.float(), 0.0))
-
-
-def _split_samples(g: Gaussians, generator: torch.Generator, n_samples: int = 2) -> Gaussians:
-    """``n_samples`` Gaussians drawn inside each of ``g`` with scales / 1.6 (3DGS split)."""
-    rep = g.subset(torch.arange(len(g), device=g.device).repeat(n_samples))
-    scales = rep.scales.detach()
-    # Drawn on the CPU generator whatever the device: a seed gives the same splits on every device.
-    offsets = torch.randn(scales.shape, generator=generator).to(scales.device) * scales
-    means = rep.means.detach() + (quat_to_rotmat(rep.quats.detach()) @ offsets[..., None])[..., 0]
-    return replace(rep, means=means, log_scales=torch.log(scales / (0.8 * n_samples)))
-
-
-def _within_budget(hot: torch.Tensor, grads: torch.Tensor, room: int) -> torch.Tensor:
-    """The ``room`` highest-gradient Gaussians of ``hot`` (all of them when they fit).
-
-    A clone or a split adds one Gaussian, so densifying ``room`` of them fills the budget exactly;
-    the pruning after each round frees room again, so a capped model keeps splitting and cloning
-    where the view-space gradient is largest instead of freezing its layout (the first version
-    skipped a whole round when it did not fit: at 240x135, where most Gaussians are "hot", the
-    model never grew beyond its SfM initialisation and then only lost Gaussians to pruning).
-    """
-    n_hot = int(hot.sum())
-    if n_hot <= room:
-        return hot
-    keep = torch.zeros_like(hot)
-    if room > 0:
-        keep[torch.topk(torch.where(hot, grads, torch.full_like(grads, -math.inf)), room).indices] = True
-    return keep
-
-
-def densify_and_prune(
-    opt: _Optimiser, stats: _DensifyStats, config: TrainConfig, extent: float, step: int, generator: torch.Generator,
-    *, prune_oversized: bool = True,
-) -> bool:
-    """Clone small / split large high-gradient Gaussians, then prune transparent and oversized ones.
-
-    ``prune_oversized=False`` keeps Gaussians above the screen / world size limits (see
-    ``TrainConfig.max_gaussians``).
-
-    Returns
-    -------
-    bool
-        True when ``config.max_gaussians`` left some high-gradient Gaussians undensified.
-    """
-    g = opt.gaussians
-    n = len(g)
-    grads = torch.nan_to_num(stats.grad_sum / stats.count, nan=0.0)
-    max_scale = g.scales.detach().max(dim=1).values
-    hot = grads >= config.densify_grad_threshold
-    capped = False
-    if config.max_gaussians is not None:
-        room = config.max_gaussians - n
-        capped = int(hot.sum()) > room
-        hot = _within_budget(hot, grads, room)
-    small = max_scale <= config.percent_dense * extent
-    clone, split = hot & small, hot & ~small
-    if bool(clone.any() | split.any()):
-        appended = Gaussians.concat([g.subset(clone).detach(), _split_samples(g.subset(split).detach(), generator)])
-        opt.rebuild(torch.nonzero(~split)[:, 0], appended)
-        g = opt.gaussians
-        grow = len(g) - (n - int(split.sum()))
-        stats.max_radius = torch.cat([stats.max_radius[~split], stats.max_radius.new_zeros(grow)])
-
-    prune = g.opacities.detach() < config.prune_opacity
-    if g.change_opacity_logits is not None:
-        prune &= torch.sigmoid(g.change_opacity_logits.detach()) < config.prune_opacity
-    if step > config.opacity_reset_every and prune_oversized:
-        prune |= stats.max_radius > config.max_screen_size
-        prune |= g.scales.detach().max(dim=1).values > config.max_world_size * extent
-    if bool(prune.any()) and not bool(prune.all()):
-        opt.rebuild(torch.nonzero(~prune)[:, 0])
-    return capped
-
-
-def reset_opacities(opt: _Optimiser, ceiling: float = 0.01) -> None:
-    """Clamp opacity (and change opacity) to at most ``ceiling`` (3DGS opacity reset)."""
-    cap = logit(ceiling)
-    for name in ("opacity_logits", "change_opacity_logits"):
-        if name in opt.names:
-            opt.reset(name, torch.clamp_max(getattr(opt.gaussians, name).detach(), cap))
 
 
 def _probe_fused_adam() -> bool:
@@ -428,8 +331,8 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    opt = _Optimiser(gaussians, config, extent)
-    stats = _DensifyStats(len(gaussians), device)
+    opt = Optimiser(gaussians, config, extent)
+    stats = DensifyStats(len(gaussians), device)
     background = torch.tensor(config.background, dtype=torch.float32, device=device)
     densify = config.densify and config.train_colors
     sh_degree = min(config.sh_degree_start, config.max_sh_degree) if config.train_colors else config.max_sh_degree
@@ -477,7 +380,7 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
             if step > config.densify_from and step % config.densify_every == 0:
                 budget_bound |= densify_and_prune(opt, stats, config, extent, step, generator,
                                                   prune_oversized=not budget_bound)
-                stats = _DensifyStats(len(opt.gaussians), device)
+                stats = DensifyStats(len(opt.gaussians), device)
             # 3DGS saves the final model before its reset would apply, so a reset on the last step is void.
             if step % config.opacity_reset_every == 0 and step < last_step:
                 reset_opacities(opt)

@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from splatkit import Camera, Gaussians
+from splatkit.densify import DensifyStats
 from splatkit.errors import ConfigError
 from splatkit.raster import change_stream, rasterize
 from splatkit.raster.projection import project_gaussians
-from splatkit.train import TrainConfig, TrainView, _DensifyStats, fit, resolve_device
+from splatkit.train import TrainConfig, TrainView, fit, resolve_device
 
 
 def test_auto_resolves_to_cuda_only_where_torch_sees_one():
@@ -75,7 +76,7 @@ def test_projection_and_streams_create_no_cpu_tensors():
     assert {t.device.type for t in (p.means2d, p.conics, p.depths, p.radii)} == {"meta"}
     stream = change_stream(g, cam)
     assert stream.values.device.type == "meta" and stream.opacities.device.type == "meta"
-    stats = _DensifyStats(len(g), "meta")
+    stats = DensifyStats(len(g), "meta")
     stats.add(p.means2d, p.radii, cam.width, cam.height)
     assert stats.grad_sum.device.type == "meta"
 

@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from splatkit import Camera, Gaussians
+from splatkit.densify import DensifyStats, densify_and_prune
 from splatkit.gaussians import logit, rgb_to_sh
 from splatkit.raster import rasterize
-from splatkit.train import TrainConfig, TrainView, _DensifyStats, _Optimiser, densify_and_prune, evaluate, fit
+from splatkit.train import Optimiser, TrainConfig, TrainView, evaluate, fit
 
 
 def textured_wall(n_side=24, seed=0) -> Gaussians:
@@ -62,7 +63,7 @@ def test_backends_train_to_the_same_psnr():
 
 
 def _one_step_optimiser(g, cfg):
-    opt = _Optimiser(g, cfg, extent=1.0)
+    opt = Optimiser(g, cfg, extent=1.0)
     loss = sum((t.float() ** 2).sum() for t in opt.gaussians.tensors().values())
     loss.backward()
     opt.adam.step()
@@ -76,7 +77,7 @@ def test_densify_clones_small_and_splits_large_keeping_adam_state():
     opt = _one_step_optimiser(g, cfg)
     moment_of_third = opt.adam.state[opt.gaussians.means]["exp_avg"][2].clone()
     scale_of_large = opt.gaussians.scales[1].detach().clone()
-    stats = _DensifyStats(3)
+    stats = DensifyStats(3)
     stats.grad_sum[:] = torch.tensor([1.0, 1.0, 0.0])  # hot, hot, cold
     stats.count[:] = 1
     densify_and_prune(opt, stats, cfg, extent=1.0, step=1, generator=torch.Generator().manual_seed(0))
@@ -98,7 +99,7 @@ def test_budget_densifies_the_highest_gradients_that_fit(budget, cloned):
     g.log_scales[:] = np.log(0.001)  # all small: each densified Gaussian is cloned (+1)
     cfg = TrainConfig(densify_grad_threshold=1e-3, percent_dense=0.01, max_gaussians=budget)
     opt = _one_step_optimiser(g, cfg)
-    stats = _DensifyStats(3)
+    stats = DensifyStats(3)
     stats.grad_sum[:] = torch.tensor([2.0, 3.0, 1.0])  # all hot; Gaussian 1 hottest, then 0
     stats.count[:] = 1
     densify_and_prune(opt, stats, cfg, extent=1.0, step=1, generator=torch.Generator().manual_seed(0))
@@ -117,7 +118,7 @@ def test_oversized_pruning_can_be_switched_off():
     late = cfg.opacity_reset_every + 100
     for prune_oversized, count in ((True, 2), (False, 3)):
         opt = _one_step_optimiser(g, cfg)
-        densify_and_prune(opt, _DensifyStats(3), cfg, extent=1.0, step=late, generator=torch.Generator(),
+        densify_and_prune(opt, DensifyStats(3), cfg, extent=1.0, step=late, generator=torch.Generator(),
                           prune_oversized=prune_oversized)
         assert len(opt.gaussians) == count
 
@@ -126,7 +127,7 @@ def test_prune_needs_both_opacities_low():
     g = Gaussians.from_points(np.eye(3), sh_degree=0, opacity=0.001).with_change(0, opacity=0.5)
     g.change_opacity_logits[0] = logit(0.001)  # Gaussian 0: both low -> pruned
     opt = _one_step_optimiser(g, TrainConfig())
-    densify_and_prune(opt, _DensifyStats(3), TrainConfig(), extent=10.0, step=1, generator=torch.Generator())
+    densify_and_prune(opt, DensifyStats(3), TrainConfig(), extent=10.0, step=1, generator=torch.Generator())
     assert len(opt.gaussians) == 2
 
 

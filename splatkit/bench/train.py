@@ -116,6 +116,7 @@ def _fit_ms(g, views, cfg, extent, steps, repeats) -> list[float]:
 def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
     """Median ms of each stage of a step, cut at detached leaves (see the module docstring)."""
     import splatkit.train as train
+    from splatkit.densify import DensifyStats
     from splatkit.raster import camera_tensors, change_stream, numba_backend, view_directions
     from splatkit.raster.projection import bin_gaussians, project_gaussians
     from splatkit.raster.sh import eval_sh
@@ -123,8 +124,8 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
     threads = train._training_threads(cfg.backend, g.device)
     times: dict[str, list[float]] = {}
     with train._torch_threads(threads):
-        opt = train._Optimiser(g, cfg, extent)
-        stats = train._DensifyStats(len(g))
+        opt = train.Optimiser(g, cfg, extent)
+        stats = DensifyStats(len(g))
         bg = torch.tensor(cfg.background)
         binner = getattr(numba_backend, "bin_gaussians", bin_gaussians)
         for step in range(steps + 2):

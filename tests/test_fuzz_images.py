@@ -22,7 +22,7 @@ from splatkit.datasets.images import load_image, load_mask
 from splatkit.datasets.stats import read_scene_json
 from splatkit.errors import SplatkitError
 from splatkit.masks import MASK_SUFFIXES, load_external_masks, read_mask
-from splatkit.synth.scene import Lighting
+from splatkit.synth.lighting import Lighting
 
 IMAGE_BYTES_EXAMPLES = 120
 MASK_MODES_EXAMPLES = 80

@@ -20,8 +20,9 @@ from splatkit.datasets.images import to_uint8
 from splatkit.datasets.paslcd import load_instance
 from splatkit.synth import SUITES, build_scene, change_mask, generate_scene, generate_suite, rebuild_scene
 from splatkit.synth.generate import SuiteConfig
+from splatkit.synth.lighting import Light, Lighting
 from splatkit.synth.render import Tracer, render_image
-from splatkit.synth.scene import Light, Lighting, SceneObject
+from splatkit.synth.scene import SceneObject
 from splatkit.synth.shapes import Part, _box
 from splatkit.synth.textures import Material, Sky
 

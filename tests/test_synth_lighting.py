@@ -10,7 +10,7 @@ import pytest
 from splatkit.cli import build_parser
 from splatkit.datasets.images import load_image
 from splatkit.synth.generate import SUITES, _scene_and_rng, generate_suite
-from splatkit.synth.scene import (
+from splatkit.synth.lighting import (
     HARSH_MIN_AMBIENT_RATIO,
     HARSH_MIN_ANGLE_DEG,
     HARSH_MIN_TEMPERATURE,

@@ -4,7 +4,7 @@ Reads the ``suite_long.csv`` of one or more ``splatkit bench suite`` outputs (e.
 ``splatkit synth --lighting harsh``, run with the relighting option off and on) and
 tabulates, per run and method, the mean over scenes of each lighting instance and its relative loss
 against Instance_1 (same lighting): Instance_2 is PASLCD's different lighting (mild), Instance_3 the
-harsh relighting (:func:`splatkit.synth.scene.harsh_lighting`). Only scenes that have every compared
+harsh relighting (:func:`splatkit.synth.lighting.harsh_lighting`). Only scenes that have every compared
 instance count, so the losses compare like with like.
 """
 

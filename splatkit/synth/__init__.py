@@ -6,7 +6,8 @@ Scenes are built from trimesh primitives (:mod:`.shapes`) with solid procedural 
 """
 
 from .generate import SUITES, change_mask, generate_scene, generate_suite, rebuild_scene
-from .scene import PASLCD_SCENES, build_scene, random_lighting
+from .lighting import random_lighting
+from .scene import PASLCD_SCENES, build_scene
 
 __all__ = [
     "SUITES",

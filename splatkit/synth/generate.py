@@ -4,7 +4,7 @@ For each scene: one inference capture of the post-change scene (shared by both i
 PASLCD) and, per instance, an independent reference capture of the pre-change scene; Instance_1's
 reference has the inference lighting, Instance_2's a different one. With ``lighting="harsh"`` a third
 instance, Instance_3, re-photographs Instance_1's reference capture (same cameras, same 3D points)
-under a harsh relighting (:func:`~splatkit.synth.scene.harsh_lighting`: the dominant light's
+under a harsh relighting (:func:`~splatkit.synth.lighting.harsh_lighting`: the dominant light's
 direction and colour and the ambient level all change, so cast shadows move), so Instance_3 against
 Instance_1 measures the lighting alone. Every folder is written to a temporary name and renamed when
 complete.
@@ -27,8 +27,9 @@ from ..cameras import Camera
 from ..datasets.colmap import write_text_model
 from ..datasets.images import save_image, save_mask, to_uint8
 from .capture import Trajectory
+from .lighting import Lighting, harsh_lighting, lighting_difference, random_lighting
 from .render import Tracer, render_ids, render_image
-from .scene import PASLCD_SCENES, Lighting, Scene, build_scene, harsh_lighting, lighting_difference, random_lighting
+from .scene import PASLCD_SCENES, Scene, build_scene
 
 FORMAT_VERSION = 1
 

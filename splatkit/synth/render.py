@@ -14,7 +14,8 @@ import numpy as np
 import open3d as o3d
 
 from ..cameras import Camera
-from .scene import Lighting, SceneObject
+from .lighting import Lighting
+from .scene import SceneObject
 from .textures import Material, Sky, albedo
 
 _MISS = np.uint32(0xFFFFFFFF)

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from splatkit.batching.tables import lighting_loss, paper_table, suite_markdown, suite_table
+from splatkit.batching.tables import lighting_loss, lighting_table, paper_table, suite_markdown, suite_table
 
 
 def summary(scene, instance, fd, ours):
@@ -39,6 +39,12 @@ def test_harsh_instances_get_their_own_loss_table():
     assert paper_table(long).loc[("Average", "Instance_3"), ("Feature Diff", "miou")] == pytest.approx(0.05)
     with pytest.raises(ValueError, match="mild, harsh"):
         lighting_loss(long, "dusk")
+    wide = lighting_table(long).set_index("method")  # a column group per lighting
+    assert list(wide.columns) == [f"{light} {k}" for light in ("same", "mild", "harsh")
+                                  for k in ("miou", "mf1", "d_miou_pct")]
+    assert wide.loc["Feature Diff", "harsh miou"] == pytest.approx(0.05)
+    assert wide.loc["Change-3DGS", "harsh d_miou_pct"] == pytest.approx(25.0)
+    assert "By lighting" in md
 
 
 def test_tabulate_only_writes_the_suite_files(tiny_suite, tmp_path, capsys):

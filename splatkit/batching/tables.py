@@ -109,11 +109,34 @@ def flat_columns(table: pd.DataFrame) -> pd.DataFrame:
     return flat.reset_index().rename(columns={"level_0": "scene", "level_1": "instance"})
 
 
+def lighting_table(long: pd.DataFrame) -> pd.DataFrame:
+    """One row per method, a column group per lighting (same / mild / harsh): mean mIoU and F1 over the scenes
+    that have the instance and Instance_1, and the relative mIoU loss (%) against same lighting.
+
+    Columns are ``"<lighting> <metric>"`` (``metric``: miou, mf1, d_miou_pct), methods in the run's order;
+    empty when the suite has no lighting instance.
+    """
+    table = lighting_losses(long)
+    if table.empty:
+        return table
+    order = {v: i for i, v in enumerate(LIGHTING.values())}
+    lightings = sorted(table["lighting"].unique(), key=order.__getitem__)
+    wide = table.pivot(index="method", columns="lighting", values=["miou", "mf1", "d_miou_pct"])
+    wide = wide.reindex(index=list(dict.fromkeys(long["method"])),
+                        columns=[(k, light) for light in lightings for k in ("miou", "mf1", "d_miou_pct")])
+    wide.columns = [f"{light} {k}" for k, light in wide.columns]
+    return wide.reset_index()
+
+
 def suite_markdown(long: pd.DataFrame) -> str:
     """The markdown of ``suite.md``."""
     from splatkit.eval import to_markdown
 
     md = "## mIoU / F1 per scene and instance\n\n" + to_markdown(flat_columns(paper_table(long)).round(3))
+    by_lighting = lighting_table(long)
+    if len(by_lighting.columns) > 4:  # more than the same-lighting group
+        md += "\n\n## By lighting: mean over scenes, and mIoU loss (%) against the same lighting\n\n" + to_markdown(
+            by_lighting.round(3))
     for lighting, title in LIGHTING_TITLES.items():
         loss = lighting_loss(long, lighting)
         if not loss.empty:
@@ -158,5 +181,5 @@ def write_suite_tables(summaries: list[dict], out: str | os.PathLike, *, root: s
     return result
 
 
-__all__ = ["suite_table", "paper_table", "lighting_loss", "lighting_losses", "LIGHTING", "flat_columns",
-           "suite_markdown", "write_suite_tables", "split_name", "METRICS"]
+__all__ = ["suite_table", "paper_table", "lighting_loss", "lighting_losses", "lighting_table", "LIGHTING",
+           "flat_columns", "suite_markdown", "write_suite_tables", "split_name", "METRICS"]

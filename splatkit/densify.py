@@ -25,7 +25,6 @@ class DensifyStats:
     """Per-Gaussian view-space gradient sums, visibility counts and largest screen radius since the last
     densification (what :func:`densify_and_prune` reads)."""
 
-
     def __init__(self, n: int, device: torch.device | str = "cpu"):
         self.grad_sum = torch.zeros(n, device=device)
         self.count = torch.zeros(n, device=device)

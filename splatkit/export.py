@@ -45,10 +45,10 @@ HEATMAP_DIM = 0.25
 
 # --------------------------------------------------------------------------- file helpers
 def _atomic_path(path: str | os.PathLike):
-    """:func:`splatkit.io.atomic_output` through a hidden temporary name with ``path``'s suffix (for
-    writers that infer the format from it)."""
+    """:func:`splatkit.io.atomic_output` through a hidden temporary name of this process with ``path``'s
+    suffix (for writers that infer the format from it)."""
     path = Path(path)
-    return atomic_output(path, path.with_name(f".{path.stem}.tmp{path.suffix}"))
+    return atomic_output(path, path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}"))
 
 
 def colormap_rgb(values: np.ndarray, cmap: str = "inferno") -> np.ndarray:

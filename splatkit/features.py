@@ -217,7 +217,7 @@ class EfficientNetLite0Extractor(_LazyModel):
         return model.eval().to(self.device)
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) in [0, 1] -> (B, 112, 33, 33) float32."""
+        """(B, 3, H, W) in [0, 1] -> (B, 112, g, g) float32, g = ceil(input_size / 16) (33 at 518)."""
         model: Any = self.model  # submodules and config are dynamic attributes
         x = resize_for_network(images.to(self.device), self.input_size)
         x = (x * 255.0 - 127.0) / 128.0
@@ -294,7 +294,7 @@ class Dinov2Extractor(_LazyModel):
         return model.eval().to(self.device)
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) in [0, 1] -> (B, hidden_size, 37, 37) float32."""
+        """(B, 3, H, W) in [0, 1] -> (B, hidden_size, g, g) float32, g = input_size / 14 (37 at 518)."""
         model: Any = self.model  # submodules and config are dynamic attributes
         x = resize_for_network(images.to(self.device), self.input_size)
         patch = model.config.patch_size

@@ -6,10 +6,8 @@ One loop serves every stage of the pipeline:
 * change fit: colours on the inference images plus the change stream on candidate masks;
 * augmented fine-tune: ``train_colors=False`` (only c̃ and α̃ are optimised, no densification).
 
-Densification follows 3DGS: the mean view-space gradient of each Gaussian (accumulated over the
-views where it was visible) is compared with ``densify_grad_threshold``. The gradient is measured
-in 3DGS's normalised device units, i.e. the pixel-space gradient times ``(W/2, H/2)``, so the
-paper's threshold 2e-4 applies unchanged (gsplat does the same).
+Densification follows 3DGS (:mod:`splatkit.densify`): the mean view-space gradient of each Gaussian,
+accumulated over the views where it was visible, against ``densify_grad_threshold``.
 
 Training runs on ``TrainConfig.device``: the Gaussians, images, targets, losses, densification
 statistics and Adam state live there, and the fitted model comes back on the device the initial

@@ -2,8 +2,9 @@
 
 A server process (``python tests/killable.py``) imports what ``splatkit detect`` needs once, then forks one
 child per command: the child runs :func:`splatkit.cli.main` as the ``splatkit`` executable would, with its
-output in a log file, and is an ordinary process to kill. torch, numba and pycolmap are imported but
-have run nothing in the server, so no thread pool is forked half-alive.
+output in a log file, and is an ordinary process to kill. The server only imports (one single-threaded
+Adam step included, the fused-Adam probe of :mod:`splatkit.train`): no numba or OpenMP thread pool
+exists yet to be forked half-alive.
 
 A child may hold one write half done: when it writes the file named ``hold`` (a file name, no folder)
 through :func:`splatkit.io.atomic_output`, the content goes to the temporary file as usual, which is then
@@ -40,7 +41,9 @@ def _holding(atomic_output, hold: str, marker: Path):
             elif Path(path).name == hold:
                 with open(tmp_path, "r+b") as f:
                     f.truncate(f.seek(0, 2) // 2)
-                marker.write_text(str(tmp_path), encoding="utf-8")
+                part = marker.with_name(marker.name + ".part")
+                part.write_text(str(tmp_path), encoding="utf-8")
+                os.replace(part, marker)  # the test sees the marker whole or not at all
                 time.sleep(3600)
 
     return held_atomic_output
@@ -66,7 +69,7 @@ def _child(request: dict) -> None:
 
         code = main(request["argv"])
     except SystemExit as exit_:
-        code = exit_.code if isinstance(exit_.code, int) else 1
+        code = exit_.code if isinstance(exit_.code, int) else int(exit_.code is not None)
     except BaseException:  # noqa: BLE001 - the log is the report
         import traceback
 
@@ -99,7 +102,10 @@ def serve() -> None:
             continue
         pid = os.fork()
         if pid == 0:
-            _child(request)
+            try:
+                _child(request)
+            finally:
+                os._exit(1)  # never back into this loop, whatever _child raised
         print(json.dumps({"pid": pid}), flush=True)
 
 
@@ -109,6 +115,7 @@ class Server:
     def __init__(self, env: dict | None = None):
         self.proc = subprocess.Popen([sys.executable, __file__], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      text=True, env=env)
+        self.running: set[int] = set()
         assert self._read() == {"ready": True}
 
     def _read(self) -> dict:
@@ -123,9 +130,12 @@ class Server:
 
     def start(self, argv: list[str], log: Path, hold: str | None = None, marker: Path | None = None) -> int:
         request = {"argv": argv, "log": str(log), "hold": hold, "marker": str(marker) if marker else None}
-        return self._send(request)["pid"]
+        pid = self._send(request)["pid"]
+        self.running.add(pid)
+        return pid
 
     def wait(self, pid: int) -> int:
+        self.running.discard(pid)
         return self._send({"wait": pid})["returncode"]
 
     def run(self, argv: list[str], log: Path) -> int:
@@ -136,6 +146,9 @@ class Server:
         return self.wait(pid)
 
     def close(self) -> None:
+        """Kill what still runs (a held child left by a failed test would keep its run lock), then stop."""
+        for pid in list(self.running):
+            self.kill(pid)
         self.proc.stdin.close()
         self.proc.wait(30)
 

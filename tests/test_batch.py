@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import pytest
 
@@ -121,3 +122,13 @@ def test_inputs_from_a_csv_and_bad_inputs(suite2, tmp_path, monkeypatch):
         batch(suite2, out=tmp_path / "x", ray="none", cpus_per_task=0, progress=False)
     monkeypatch.setenv(FAULT_ENV, "Tiny/*:2,other:always")
     assert injected_faults("Tiny/Instance_1") == 2 and injected_faults("Tiny2/Instance_1") == 0
+
+
+def test_a_record_without_a_newer_field_matches_its_default():
+    from splatkit.batching.tasks import config_matches
+
+    recorded = FAST.to_dict()
+    recorded.pop("feature_size")  # a metrics.json written before the field existed
+    assert config_matches(recorded, replace(FAST, feature_size=518))
+    assert not config_matches(recorded, FAST)  # FAST asks for 224
+    assert not config_matches({**recorded, "feature_size": 300}, replace(FAST, feature_size=518))

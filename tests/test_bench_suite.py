@@ -40,7 +40,7 @@ def test_harsh_instances_get_their_own_loss_table():
     with pytest.raises(ValueError, match="mild, harsh"):
         lighting_loss(long, "dusk")
     wide = lighting_table(long).set_index("method")  # a column group per lighting
-    assert list(wide.columns) == [f"{light} {k}" for light in ("same", "mild", "harsh")
+    assert list(wide.columns) == [f"{light} {k}" for light in ("none", "mild", "harsh")
                                   for k in ("miou", "mf1", "d_miou_pct")]
     assert wide.loc["Feature Diff", "harsh miou"] == pytest.approx(0.05)
     assert wide.loc["Change-3DGS", "harsh d_miou_pct"] == pytest.approx(25.0)

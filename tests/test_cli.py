@@ -81,7 +81,10 @@ def test_print_config_round_trips(tmp_path, capsys):
     (["--features", "dinov2_vits14", "--feature-size", "230"], "multiple of 14"),
     (["--features", "dinov2_vits14"], "huggingface-cli download facebook/dinov2-small"),
 ])
-def test_bad_options_fail_before_any_work(tiny_suite, tmp_path, capsys, flags, option):
+def test_bad_options_fail_before_any_work(tiny_suite, tmp_path, capsys, monkeypatch, flags, option):
+    import huggingface_hub.constants
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty_hf_cache"))  # no DINOv2
     out = tmp_path / "run"
     assert main(["detect", str(tiny_suite / "Tiny" / "Instance_1"), "--out", str(out), *flags]) == 1
     assert option in capsys.readouterr().err

@@ -18,6 +18,7 @@ import torch
 
 import splatkit.raster as raster
 from splatkit import Camera, Gaussians
+from splatkit.densify import DensifyStats
 from splatkit.errors import ConfigError
 from splatkit.gaussians import logit
 from splatkit.raster import change_stream, rasterize, resolve_backend
@@ -25,7 +26,7 @@ from splatkit.raster.gsplat_backend import load_gsplat, screen_radii
 from splatkit.raster.projection import DILATION, NEAR_PLANE, Projected, bin_gaussians, project_gaussians
 from splatkit.raster.sh import eval_sh
 from splatkit.raster.torch_backend import composite
-from splatkit.train import TrainConfig, TrainView, _DensifyStats, fit
+from splatkit.train import TrainConfig, TrainView, fit
 
 
 def _fake_rasterization(calls: list[dict], per_axis_radii: bool):
@@ -129,7 +130,7 @@ def test_adapter_matches_the_reference_forward_and_backward(fake_gsplat, rgb):
     visible = ref_out.radii > 0
     torch.testing.assert_close(out.means2d.grad[visible], ref_out.means2d.grad[visible], atol=1e-6, rtol=1e-4)
     torch.testing.assert_close(out.means2d[visible], ref_out.means2d.detach()[visible])
-    stats, ref_stats = _DensifyStats(len(visible)), _DensifyStats(len(visible))
+    stats, ref_stats = DensifyStats(len(visible)), DensifyStats(len(visible))
     stats.add(out.means2d.grad, out.radii, 40, 30)
     ref_stats.add(ref_out.means2d.grad, ref_out.radii, 40, 30)
     torch.testing.assert_close(stats.grad_sum, ref_stats.grad_sum)

@@ -29,26 +29,32 @@ from splatkit.runlock import read_holder, run_lock
 @dataclass(frozen=True)
 class Kill:
     """A moment to SIGKILL a run at: in the middle of writing ``file`` (``when="write"``: half of it in its
-    temporary file, not renamed), or ``delay`` seconds after ``file`` appeared (``when="after"``: inside the
-    next stage's work, at a seeded random delay)."""
+    temporary file, not renamed), or inside the work of ``stage`` (``when="during"``: ``fraction`` of the
+    uninterrupted run's time for that stage after the start, a seeded random draw)."""
 
     when: str
-    file: str
-    delay: float = 0.0
+    file: str = ""
+    stage: str = ""
+    fraction: float = 0.0
 
 
-_delays = random.Random(25)
+_draws = random.Random(25)
+
+
+def _during(stage: str) -> Kill:
+    # At most half the stage's time: the run, which also loads the finished stages first, is still inside it.
+    return Kill("during", stage=stage, fraction=_draws.uniform(0.1, 0.5))
+
+
 #: The SIGKILL moments of one run, in the order the run reaches them; each kill is resumed by the next
-#: start: the stage models and candidate masks of ``RUN/cache`` and a stage stamp mid-write, every stage
-#: after the first mid-work, and the outputs (a mask, the change-coloured model, the metrics) mid-write.
+#: start. A stage's writes come before the kill inside it, so a kill that lands late still leaves every later
+#: moment ahead of the run: the stage models and candidate masks of ``RUN/cache`` and a stage stamp
+#: mid-write, every stage mid-work, and the outputs (a mask, the change-coloured model, the metrics) mid-write.
 KILL_POINTS = (
-    Kill("write", "reference.ply"), Kill("write", "reference.json"),
-    Kill("after", "reference.json", _delays.uniform(0.0, 0.4)),
-    Kill("write", "inference_masks.npz"), Kill("write", "candidates.json"),
-    Kill("after", "candidates.json", _delays.uniform(0.0, 0.4)),
-    Kill("write", "change.ply"),
-    Kill("after", "change.json", _delays.uniform(0.0, 0.4)),
-    Kill("write", "augmented.ply"),
+    Kill("write", "reference.ply"), Kill("write", "reference.json"), _during("reference"),
+    Kill("write", "inference_masks.npz"), Kill("write", "candidates.json"), _during("candidates"),
+    Kill("write", "change.ply"), _during("change"),
+    Kill("write", "augmented.ply"), _during("augment"),
     Kill("write", "test_002.png"), Kill("write", "change_3dgs.ply"), Kill("write", "metrics.json"),
 )
 #: The run is first stopped with SIGTERM once this stage file exists (after the reference stage).
@@ -67,6 +73,10 @@ def _outputs(run: Path) -> dict:
     masks = {p.name: p.read_bytes() for p in sorted((run / "masks" / "binary").glob("*.png"))}
     assert masks, f"no masks in {run}"
     return {"masks": masks, "methods": json.loads((run / "metrics.json").read_text())["methods"]}
+
+
+def _stage_seconds(run: Path) -> dict[str, float]:
+    return json.loads((run / "metrics.json").read_text())["stage_seconds"]
 
 
 def _ended(pid: int) -> bool:
@@ -99,16 +109,16 @@ def server():
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(instance, server, tmp_path_factory) -> dict:
+def uninterrupted(instance, server, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("uninterrupted") / "run"
     log = out.parent / "log.txt"
     assert server.run(_detect_args(instance, out), log) == 0, log.read_text()[-2000:]
-    return _outputs(out)
+    return out
 
 
 def test_stopped_run_exits_cleanly_with_the_resume_message(instance, tmp_path):
     """SIGTERM to the real ``splatkit detect`` process after the first stage: exit 143, the resume message, no
-    native stack dump (pycolmap's glog handler) and no traceback; the run then resumes to the end."""
+    native stack dump (pycolmap's glog handler) and no traceback."""
     out = tmp_path / "run"
     command = [sys.executable, "-m", "splatkit.cli", *_detect_args(instance, out)]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -128,7 +138,7 @@ def test_stopped_run_exits_cleanly_with_the_resume_message(instance, tmp_path):
 def test_run_killed_at_every_stage_and_write_resumes_to_the_same_outputs(instance, server, uninterrupted, tmp_path):
     """SIGKILL at each of ``KILL_POINTS`` in turn, each kill resumed by the next start, then one more run: the
     masks and metrics equal the uninterrupted run's, and no half-written file was read or left behind."""
-    out = tmp_path / "run"
+    out, stage_seconds = tmp_path / "run", _stage_seconds(uninterrupted)
     for i, point in enumerate(KILL_POINTS):
         log, marker = tmp_path / f"kill_{i}.log", tmp_path / f"kill_{i}.marker"
         if point.when == "write":
@@ -139,12 +149,11 @@ def test_run_killed_at_every_stage_and_write_resumes_to_the_same_outputs(instanc
                 f"{point.file}: the partial write should sit in {partial.name} only"
         else:
             pid = server.start(_detect_args(instance, out), log)
-            _wait_for(out / "cache" / point.file, pid, log, point.file)
-            time.sleep(point.delay)
+            time.sleep(point.fraction * stage_seconds[point.stage])
         assert server.kill(pid) == -signal.SIGKILL, f"{point} did not kill the run: {log.read_text()[-2000:]}"
     log = tmp_path / "final.log"
     assert server.run(_detect_args(instance, out), log) == 0, log.read_text()[-2000:]
-    assert _outputs(out) == uninterrupted
+    assert _outputs(out) == _outputs(uninterrupted)
     assert not [p for p in out.rglob("*") if ".tmp" in p.name], "a half-written file was left behind"
 
 

@@ -97,7 +97,7 @@ def test_lighting_losses_compare_each_instance_with_instance_1():
             ("B", "Instance_1", 0.3), ("B", "Instance_2", 0.3)]  # B has no harsh instance
     long = pd.DataFrame([{"scene": s, "instance": i, "method": "m", "miou": v, "mf1": v} for s, i, v in rows])
     table = lighting_losses(long).set_index("lighting")
-    assert list(table.index) == ["same", "mild", "harsh"]
+    assert list(table.index) == ["none", "mild", "harsh"]
     assert table.loc["mild", "d_miou_pct"] == pytest.approx(100 * (0.4 - 0.35) / 0.4)
     assert table.loc["harsh", "d_miou_pct"] == pytest.approx(50.0)  # scene A only: like with like
-    assert table.loc["harsh", "scenes"] == 1 and table.loc["same", "d_miou_pct"] == 0
+    assert table.loc["harsh", "scenes"] == 1 and table.loc["none", "d_miou_pct"] == 0

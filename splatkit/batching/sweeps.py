@@ -31,7 +31,9 @@ from splatkit.batching.tasks import Task, TaskResult, find_instances
 from splatkit.change.config import DetectConfig
 from splatkit.errors import ConfigError, InputError, MissingInputError
 
-#: Fields the reference and candidate stages depend on: settings equal on these share those stages.
+#: Fields the reference stage depends on (and most of what the candidate stage does): settings equal on these
+#: share the seeded stage files, and each stage's stamp decides what is reused (``relight`` and ``feature_size``
+#: change the candidates, so their stamps reject them).
 UPSTREAM_FIELDS = ("ref_iterations", "sh_degree", "max_gaussians", "seed", "init_points", "features", "weights",
                    "downscale", "backend", "device")
 

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from splatkit.synth.lighting import LIGHTING_CHANGE
+
 METRICS = ("miou", "mf1", "mean_fp", "mean_fn")
 
 
@@ -43,9 +45,8 @@ def paper_table(long: pd.DataFrame) -> pd.DataFrame:
     return pd.concat([wide, pd.DataFrame(means)])
 
 
-#: Lighting of each instance of the synthetic suite against its inference capture: Instance_2 is
-#: PASLCD's different lighting (mild), Instance_3 the harsh relighting of ``splatkit synth --lighting harsh``.
-LIGHTING = {"Instance_1": "same", "Instance_2": "mild", "Instance_3": "harsh"}
+#: The lighting change of each instance (none / mild / harsh; :data:`splatkit.synth.lighting.LIGHTING_CHANGE`).
+LIGHTING = LIGHTING_CHANGE
 LIGHTING_TITLES = {"mild": "different lighting (Instance_2 vs Instance_1, %)",
                    "harsh": "harsh relighting (Instance_3 vs Instance_1, %)"}
 
@@ -65,9 +66,9 @@ def lighting_losses(long: pd.DataFrame, metrics: tuple[str, ...] = ("miou", "mf1
     Returns
     -------
     DataFrame
-        Columns ``method``, ``lighting`` (same / mild / harsh), ``scenes`` (how many scenes have both
+        Columns ``method``, ``lighting`` (the change: none / mild / harsh), ``scenes`` (how many scenes have both
         this instance and Instance_1), each metric's mean over those scenes and ``d_<metric>_pct``,
-        ``100 (same - other) / same`` over the same scenes (0 for ``same``).
+        ``100 (none - other) / none`` over the same scenes (0 for ``none``).
     """
     rows = []
     for (method, instance), group in long[long["instance"].isin(LIGHTING)].groupby(["method", "instance"]):
@@ -110,8 +111,8 @@ def flat_columns(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def lighting_table(long: pd.DataFrame) -> pd.DataFrame:
-    """One row per method, a column group per lighting (same / mild / harsh): mean mIoU and F1 over the scenes
-    that have the instance and Instance_1, and the relative mIoU loss (%) against same lighting.
+    """One row per method, a column group per lighting change (none / mild / harsh): mean mIoU and F1 over the
+    scenes that have the instance and Instance_1, and the relative mIoU loss (%) against no change.
 
     Columns are ``"<lighting> <metric>"`` (``metric``: miou, mf1, d_miou_pct), methods in the run's order;
     empty when the suite has no lighting instance.
@@ -134,8 +135,9 @@ def suite_markdown(long: pd.DataFrame) -> str:
 
     md = "## mIoU / F1 per scene and instance\n\n" + to_markdown(flat_columns(paper_table(long)).round(3))
     by_lighting = lighting_table(long)
-    if len(by_lighting.columns) > 4:  # more than the same-lighting group
-        md += "\n\n## By lighting: mean over scenes, and mIoU loss (%) against the same lighting\n\n" + to_markdown(
+    if len(by_lighting.columns) > 4:  # more than the group of Instance_1
+        md += ("\n\n## By lighting change (none / mild / harsh): mean over scenes, and mIoU loss (%) against none"
+               "\n\n") + to_markdown(
             by_lighting.round(3))
     for lighting, title in LIGHTING_TITLES.items():
         loss = lighting_loss(long, lighting)

@@ -150,12 +150,16 @@ def make_tasks(root: str | os.PathLike, out: str | os.PathLike, config: DetectCo
 
 # ------------------------------------------------------------------------------------------ resume
 def config_matches(recorded: dict, config: DetectConfig) -> bool:
-    """Whether a ``metrics.json`` config (resolved) is what ``config`` resolves to (``"auto"`` fields: any)."""
-    wanted = config.to_dict()
+    """Whether a ``metrics.json`` config (resolved) is what ``config`` resolves to (``"auto"`` fields: any).
+
+    A field the record lacks (a run made before the field existed) matches its default value.
+    """
+    wanted, defaults = config.to_dict(), DetectConfig().to_dict()
     for key in _AUTO_FIELDS:
         if wanted.get(key) == "auto":
             wanted.pop(key)
-    return all(key in recorded and recorded[key] == value for key, value in wanted.items())
+    return all(recorded[key] == value if key in recorded else value == defaults.get(key)
+               for key, value in wanted.items())
 
 
 def finished_summary(task: Task) -> dict | None:

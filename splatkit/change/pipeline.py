@@ -107,6 +107,7 @@ class Pipeline:
     def run(self) -> PipelineResult:
         """Run (or load) every stage and render the final masks at the inference cameras."""
         check_capture(self.instance)
+        self.extractor  # noqa: B018  # finds the extractor's weights: a missing file fails before any training
         cfg, inst, c = self.config.resolved(self.instance), self.instance, self.cache.dir
         seconds: dict[str, float] = {}
         # 3DGS_ref depends on the reference capture only: experiments that vary the inference set reuse it.

@@ -13,7 +13,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "Instance_k/gt_mask): <prefix>_area.png (per-image changed area, indoor/outdoor stacked), "
         "<prefix>_types.png (structural vs surface per add/remove/move; needs scene.json as written by "
         "`splatkit synth`), <prefix>_lighting.png (each instance's lighting change: dominant-light angle "
-        "and ambient ratio, by class same/mild/harsh; from scene.json), <prefix>_images.csv and <prefix>.md.",
+        "and ambient ratio, by lighting change none/mild/harsh; from scene.json), <prefix>_images.csv and <prefix>.md.",
     )
     p.add_argument("root", help="dataset root, e.g. datasets/synth-paslcd")
     p.add_argument("--out", required=True, help="output folder, e.g. figures")

@@ -2,7 +2,7 @@
 
 (a) per-image changed-area histogram, indoor and outdoor stacked; (b) change-type distribution
 (add / remove / move-swap, structural vs surface); (c) how far each instance's reference lighting is
-from its inference capture's (same / mild / harsh: dominant-light angle, colour temperature, ambient
+from its inference capture's (lighting change none / mild / harsh: dominant-light angle, colour temperature, ambient
 ratio). Areas come from the ``gt_mask`` files, so they work on the real PASLCD; change types and
 lighting need the synthetic suite's ``scene.json``.
 """
@@ -246,7 +246,7 @@ def _save(fig, path) -> Path:
 
 
 def markdown_report(stats: DatasetStats) -> str:
-    """The area summary and the change-type table as Markdown."""
+    """The area summary, the change-type table and (where recorded) the lighting table as Markdown."""
     area = area_summary(stats).round(2)
     types = type_table(stats)
     total = max(int(types.values.sum()), 1)

@@ -27,7 +27,7 @@ from ..cameras import Camera
 from ..datasets.colmap import write_text_model
 from ..datasets.images import save_image, save_mask, to_uint8
 from .capture import Trajectory
-from .lighting import Lighting, harsh_lighting, lighting_difference, random_lighting
+from .lighting import LIGHTING_CHANGE, Lighting, harsh_lighting, lighting_difference, random_lighting
 from .render import Tracer, render_ids, render_image
 from .scene import PASLCD_SCENES, Scene, build_scene
 
@@ -66,8 +66,6 @@ SUITES = {
 CHANGED_FRACTION_RANGE = (0.0015, 0.2)
 #: ``lighting`` choices of :func:`generate_suite`: the instances each one writes.
 LIGHTING_INSTANCES = {"mild": ("Instance_1", "Instance_2"), "harsh": ("Instance_1", "Instance_2", "Instance_3")}
-#: What each instance's reference lighting is, against the inference capture's (``scene.json``).
-LIGHTING_CHANGE = {"Instance_1": "none", "Instance_2": "mild", "Instance_3": "harsh"}
 
 
 def change_mask(pre: Tracer, post: Tracer, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

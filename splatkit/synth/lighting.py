@@ -15,6 +15,11 @@ from ..errors import InputError
 if TYPE_CHECKING:
     from .scene import Scene
 
+#: The lighting change of each instance of the synthetic suite: its reference capture's lighting against its
+#: inference capture's (``scene.json`` ``lighting_change``). Instance_2 is PASLCD's different lighting,
+#: Instance_3 the harsh relighting of ``splatkit synth --lighting harsh`` (:func:`harsh_lighting`).
+LIGHTING_CHANGE = {"Instance_1": "none", "Instance_2": "mild", "Instance_3": "harsh"}
+
 
 def _json_vector(d: dict, key: str, what: str) -> np.ndarray:
     """``d[key]`` as 3 finite floats, or :class:`InputError` naming the field."""

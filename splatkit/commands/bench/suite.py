@@ -3,7 +3,8 @@
 A :func:`splatkit.batching.batch` with the suite's settings: ``detect`` on every instance (in this process
 or on Ray; stage caches make re-runs resume), then mIoU and F1 per scene and instance for Feature
 Diff, per-view F&S and Change-3DGS (+aug, +alpha), with the averages and the relative loss of
-Instance_2 (different lighting) against Instance_1 (:mod:`splatkit.batching.tables`).
+Instance_2 (different lighting) and, where the suite has it, Instance_3 (harsh relighting) against
+Instance_1 (:mod:`splatkit.batching.tables`).
 """
 
 from __future__ import annotations

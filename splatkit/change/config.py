@@ -170,8 +170,9 @@ class DetectConfig:
     relight : {"none", "affine", "gain", "sh"}
         Relight the rendered model to the lighting of the photos it is compared with before the candidate
         masks (:mod:`splatkit.relight`; geometry frozen, a robust loss): ``"none"`` is the paper's. Off by
-        default: measured on one harsh-relighting instance only (Cantina/Instance_3: final mIoU 0.440 ->
-        0.521 with ``"gain"``, with lower recall on added objects and decals).
+        default until measured under same and mild lighting too: on the suite's 10 harsh-relighting
+        instances ``"gain"`` raises the final mIoU from 0.367 to 0.385 (8 of 10 scenes;
+        ``benchmarks/results/suite_harsh_relight_gain``).
     sh_degree : int
         SH degree of the RGB colours, 0..3.
     init_points : {"interpolated", "sparse", "auto"}

@@ -27,6 +27,8 @@ from splatkit.errors import SplatkitError
 
 #: Commands that never read a COLMAP model, so need not load pycolmap before the signal handlers.
 _WITHOUT_PYCOLMAP = frozenset({"eval", "view", "stats"})
+#: Errors caused by the user's input: one line, no traceback.
+_INPUT_ERRORS = (SplatkitError, FileNotFoundError, ValueError)
 #: The signals that stop a command cleanly.
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -90,6 +92,25 @@ def _stop_handlers() -> Iterator[None]:
             signal.signal(s, handler if handler is not None else signal.SIG_DFL)
 
 
+def _stop_signal(err: BaseException) -> int | None:
+    """The signal behind ``err``, or None when it is not a stop.
+
+    A signal that arrives while a compiled kernel runs raises :class:`Stopped` as the kernel
+    returns, and the interpreter reports that as a ``SystemError`` whose cause is the
+    ``Stopped``; the chain of causes and contexts is searched for it.
+    """
+    seen: set[int] = set()
+    current: BaseException | None = err
+    while current is not None and id(current) not in seen:
+        if isinstance(current, Stopped):
+            return current.signum
+        if isinstance(current, KeyboardInterrupt):
+            return int(signal.SIGINT)
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return None
+
+
 def _resume_hint(args) -> str:
     run = getattr(args, "out", None) or "RUN"
     return f"interrupted; run the same command again to resume (finished stages are kept in {run}/cache)"
@@ -106,15 +127,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _stop_handlers():
             return int(args.func(args) or 0)
-    except (Stopped, KeyboardInterrupt) as stop:
-        if args.debug:
+    except BaseException as err:
+        signum = _stop_signal(err)
+        if args.debug or (signum is None and not isinstance(err, _INPUT_ERRORS)):
             raise
-        signum = stop.signum if isinstance(stop, Stopped) else signal.SIGINT
-        print(f"\nsplatkit {args.command}: {_resume_hint(args)}", file=sys.stderr)
-        return 128 + int(signum)
-    except (SplatkitError, FileNotFoundError, ValueError) as err:
-        if args.debug:
-            raise
+        if signum is not None:
+            print(f"\nsplatkit {args.command}: {_resume_hint(args)}", file=sys.stderr)
+            return 128 + signum
         # Input errors carry a message naming the file and the fix; a traceback would bury it.
         print(f"splatkit {args.command}: error: {err}", file=sys.stderr)
         return 1

@@ -79,3 +79,26 @@ def test_signals_stop_with_the_resume_message(monkeypatch, capsys, signum):
     assert ("splatkit boom: interrupted; run the same command again to resume (finished stages are kept in "
             "my/run/cache)") in capsys.readouterr().err
     assert {s: signal.getsignal(s) for s in before} == before  # the caller's handlers are back
+
+
+def _stopped_inside_a_kernel(args):
+    # What CPython reports when the signal handler raises as a compiled (numba) kernel returns.
+    try:
+        raise cli.Stopped(signal.SIGTERM)
+    except cli.Stopped as stop:
+        raise SystemError("CPUDispatcher(<function _bin_kernel>) returned a result with an exception set") from stop
+
+
+def test_a_stop_the_interpreter_wrapped_is_still_a_stop(monkeypatch, capsys):
+    """SIGTERM landing inside a numba kernel surfaces as ``SystemError`` caused by ``Stopped``: still exit 143
+    with the resume message and no traceback."""
+    monkeypatch.setattr(cli, "build_parser", _parser_with(_stopped_inside_a_kernel))
+    assert cli.main(["boom", "--out", "my/run"]) == 128 + signal.SIGTERM
+    err = capsys.readouterr().err
+    assert "interrupted; run the same command again to resume" in err and "Traceback" not in err
+
+
+def test_a_system_error_without_a_stop_keeps_its_traceback(monkeypatch):
+    monkeypatch.setattr(cli, "build_parser", _parser_with(_raiser(SystemError("a defect, not a stop"))))
+    with pytest.raises(SystemError, match="a defect"):
+        cli.main(["boom"])

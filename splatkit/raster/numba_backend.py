@@ -7,7 +7,7 @@ changes *how* they are evaluated:
 * **Forward** (:func:`_forward_kernel`), parallel over 16x16 tiles (``prange``): each tile walks its
   depth-sorted Gaussians front to back and, for each, touches only the pixels of the tile inside
   its footprint -- the ellipse where ``o·exp(power) >= 1/255`` and ``power >= -4.5``, solved
-  row by row (:func:`_footprint`, :func:`_row_span`) and padded by the rounding error of
+  row by row (:func:`_footprint`, once per Gaussian and call; :func:`_row_span`) and padded by the rounding error of
   ``power``, so the exact per-pixel tests still decide. Per-pixel state (transmittance,
   accumulated colour, "done" flags) of both streams lives in small per-tile arrays; a tile stops
   as soon as every pixel of both streams has stopped. It keeps, per pixel, the final
@@ -67,11 +67,11 @@ _JIT = dict(cache=True, fastmath=False, nogil=True)
 
 # Index of each constant in the ``consts`` array handed to the kernels in the inputs' dtype
 # (numba would promote a float32 expression with a Python float literal to float64).
-_HALF, _POWER_MIN, _ALPHA_MAX, _ALPHA_MIN, _T_MIN, _ONE, _EPS = range(7)
+_HALF, _POWER_MIN, _ALPHA_MAX, _ALPHA_MIN, _T_MIN, _ONE = range(6)
 
 
 def _constants(dtype: np.dtype) -> np.ndarray:
-    return np.array([0.5, POWER_MIN, ALPHA_MAX, ALPHA_MIN, T_MIN, 1.0, np.finfo(dtype).eps], dtype=dtype)
+    return np.array([0.5, POWER_MIN, ALPHA_MAX, ALPHA_MIN, T_MIN, 1.0], dtype=dtype)
 
 
 @njit(**_JIT)
@@ -97,6 +97,19 @@ def _footprint(a, b, c, opacity, eps):
     terms = a * ex2 + c * ey2 + 2.0 * abs(b) * math.sqrt(ex2 * ey2)
     two_level = 2.0 * (level + 1e-4 + 8.0 * eps * terms)
     return two_level, math.sqrt(two_level * c / det), math.sqrt(two_level * a / det)
+
+
+@njit(parallel=True, **_JIT)
+def _footprints_kernel(conics, opacities, x_opacities, has_extra, eps, out):
+    """:func:`_footprint` of every Gaussian into ``out`` (N, 3) float64: ``(2 level, ex, ey)``.
+
+    Once per call, not once per (Gaussian, tile) pair: a Gaussian touches about three tiles, and the
+    forward and the backward both read it.
+    """
+    for g in prange(conics.shape[0]):
+        o = opacities[g]
+        xo = x_opacities[g] if has_extra else o
+        out[g, 0], out[g, 1], out[g, 2] = _footprint(conics[g, 0], conics[g, 1], conics[g, 2], max(o, xo), eps)
 
 
 @njit(**_JIT)
@@ -147,7 +160,7 @@ _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 
 @njit(parallel=True, **_JIT)
 def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids, tile_ranges,
-                    tiles_x, pix_x, pix_y, background, consts,
+                    tiles_x, pix_x, pix_y, background, consts, footprints,
                     image, alpha, x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop):
     """Front-to-back compositing of every tile; writes the outputs in place.
 
@@ -162,7 +175,9 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         The tile bins.
     pix_x (W,), pix_y (H,)
         Pixel-centre coordinates ``j + 0.5`` / ``i + 0.5`` in the dtype.
-    background (C,) float64, consts (7,) dtype
+    background (C,) float64, consts (6,) dtype
+    footprints (N, 3) float64
+        :func:`_footprints_kernel` of the Gaussians.
     image (H, W, C), alpha (H, W), x_image (H, W, E), x_alpha (H, W)
         Outputs in the dtype.
     t_end, x_t_end (H, W) float64; n_stop, x_n_stop (H, W) int32
@@ -173,7 +188,6 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     n_ch, n_x = colors.shape[1], x_values.shape[1]
     half, power_min, alpha_max = consts[_HALF], consts[_POWER_MIN], consts[_ALPHA_MAX]
     alpha_min, t_min, one = consts[_ALPHA_MIN], consts[_T_MIN], consts[_ONE]
-    eps = np.float64(consts[_EPS])
     n_tiles = tile_ranges.shape[0] - 1
     for tile in prange(n_tiles):
         start, end = tile_ranges[tile], tile_ranges[tile + 1]
@@ -200,7 +214,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             xo = x_opacities[g] if has_extra else o
-            two_level, ex, ey = _footprint(a, b, c, max(o, xo), eps)
+            two_level, ex, ey = footprints[g, 0], footprints[g, 1], footprints[g, 2]
             if ex < 0.0:
                 continue
             for ch in range(n_ch):
@@ -273,8 +287,8 @@ _G_COLORS = 7
 
 @njit(parallel=True, **_JIT)
 def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids,
-                     tile_ranges, tiles_x, pix_x, pix_y, background, consts, t_end, x_t_end, n_stop, x_n_stop,
-                     grad_image, grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
+                     tile_ranges, tiles_x, pix_x, pix_y, background, consts, footprints, t_end, x_t_end, n_stop,
+                     x_n_stop, grad_image, grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
     """Back-to-front gradients of every tile into ``grad_isect`` (I, 7 + C + E) float64.
 
     Each tile zeroes its own rows first, so the buffer may hold anything on entry (it is reused).
@@ -296,7 +310,6 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
     n_ch, n_x = colors.shape[1], x_values.shape[1]
     half, power_min, alpha_max, alpha_min, one = (
         consts[_HALF], consts[_POWER_MIN], consts[_ALPHA_MAX], consts[_ALPHA_MIN], consts[_ONE])
-    eps = np.float64(consts[_EPS])
     n_tiles = tile_ranges.shape[0] - 1
     for tile in prange(n_tiles):
         start, end = tile_ranges[tile], tile_ranges[tile + 1]
@@ -346,7 +359,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             xo = x_opacities[g] if has_extra else o
-            two_level, ex, ey = _footprint(a, b, c, max(o, xo), eps)
+            two_level, ex, ey = footprints[g, 0], footprints[g, 1], footprints[g, 2]
             if ex < 0.0:
                 continue
             a64, b64, c64 = np.float64(a), np.float64(b), np.float64(c)
@@ -477,6 +490,9 @@ class _Composite(torch.autograd.Function):
         common = (has_main, has_extra, _np(gids, torch.int64), _np(tile_ranges, torch.int64), tiles_x,
                   np.arange(width, dtype=npd) + npd.type(0.5), np.arange(height, dtype=npd) + npd.type(0.5),
                   _np(background, torch.float64), _constants(npd))
+        footprints = np.empty((means2d.shape[0], 3))
+        _footprints_kernel(arrays[1], arrays[2], arrays[4], has_extra, np.finfo(npd).eps, footprints)
+        common = (*common, footprints)
         n_ch, n_x = colors.shape[1], x_values.shape[1]
         image = np.empty((height, width, n_ch), npd)
         alpha = np.empty((height, width), npd)
@@ -621,7 +637,8 @@ def bin_gaussians(projected: Projected, width: int, height: int) -> TileBins:
     with torch.no_grad():
         x0, y0, x1, y1 = tile_rects(projected.means2d, projected.radii, width, height)
         # Empty rectangles (x1 == x0, or y1 <= y0) contribute nothing in the kernel's loops.
-        order = torch.sort(projected.depths.detach(), stable=True).indices
-    ids, ranges = _bin_kernel(order.numpy(), x0.numpy(), y0.numpy(), x1.numpy(), y1.numpy(), tiles_x,
+        # numpy's stable argsort gives torch.sort(stable=True)'s order (tested) several times faster.
+        order = np.argsort(projected.depths.detach().numpy(), kind="stable")
+    ids, ranges = _bin_kernel(order, x0.numpy(), y0.numpy(), x1.numpy(), y1.numpy(), tiles_x,
                               tiles_x * tiles_y)
     return TileBins(torch.from_numpy(ids), torch.from_numpy(ranges), tiles_x, tiles_y)

@@ -44,13 +44,6 @@ HEATMAP_DIM = 0.25
 
 
 # --------------------------------------------------------------------------- file helpers
-def _atomic_path(path: str | os.PathLike):
-    """:func:`splatkit.io.atomic_output` through a hidden temporary name of this process with ``path``'s
-    suffix (for writers that infer the format from it)."""
-    path = Path(path)
-    return atomic_output(path, path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}"))
-
-
 def colormap_rgb(values: np.ndarray, cmap: str = "inferno") -> np.ndarray:
     """Colours of ``values`` under a matplotlib colour map.
 
@@ -171,7 +164,7 @@ def export_pointcloud(g: Gaussians, path: str | os.PathLike, *, cmap: str = "inf
 
     pcd = change_pointcloud(g, cmap=cmap, threshold=threshold)
     path = Path(path)
-    with _atomic_path(path) as tmp:
+    with atomic_output(path, keep_suffix=True) as tmp:
         # the stub wants PathLike; Open3D takes a str
         if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):  # type: ignore[arg-type]
             raise ValueError(f"{path}: Open3D could not write the point cloud (is the suffix .ply?)")
@@ -222,9 +215,9 @@ def export_instances(instances: list[ChangeInstance], json_path: str | os.PathLi
     import open3d as o3d
 
     doc = {**(meta or {}), "instances": [inst.to_json() for inst in instances]}
-    with _atomic_path(json_path) as tmp:
+    with atomic_output(json_path, keep_suffix=True) as tmp:
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    with _atomic_path(lineset_path) as tmp:
+    with atomic_output(lineset_path, keep_suffix=True) as tmp:
         if not instances:
             _write_empty_lineset(tmp)
         # the stub wants PathLike; Open3D takes a str

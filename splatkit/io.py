@@ -54,7 +54,8 @@ def _discard(tmp: Path) -> None:
 
 
 @contextmanager
-def atomic_output(path: str | os.PathLike, tmp: str | os.PathLike | None = None) -> Iterator[Path]:
+def atomic_output(path: str | os.PathLike, tmp: str | os.PathLike | None = None, *,
+                  keep_suffix: bool = False) -> Iterator[Path]:
     """A temporary path to write ``path`` through; renamed to ``path`` when the block ends without error.
 
     Parameters
@@ -62,8 +63,11 @@ def atomic_output(path: str | os.PathLike, tmp: str | os.PathLike | None = None)
     path : path
         The file to write (its folder is created).
     tmp : path, optional
-        The temporary name (beside ``path``); ``path`` + ``.tmp`` by default. Give one where the writer
-        picks its format from the suffix.
+        The temporary name (beside ``path``); ``path`` + ``.tmp`` by default.
+    keep_suffix : bool
+        Write through ``.<stem>.<pid>.tmp<suffix>`` beside ``path`` instead: hidden, this process's
+        own, and with ``path``'s suffix, for writers that pick the format from it (Pillow,
+        matplotlib, Open3D).
 
     Yields
     ------
@@ -77,7 +81,12 @@ def atomic_output(path: str | os.PathLike, tmp: str | os.PathLike | None = None)
         temporary file is removed and ``path`` keeps its previous content.
     """
     path = Path(path)
-    tmp = Path(tmp) if tmp is not None else path.with_name(path.name + ".tmp")
+    if tmp is not None:
+        tmp = Path(tmp)
+    elif keep_suffix:
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    else:
+        tmp = path.with_name(path.name + ".tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         yield tmp

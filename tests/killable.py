@@ -32,8 +32,8 @@ from pathlib import Path
 
 def _holding(atomic_output, hold: str, marker: Path):
     @contextlib.contextmanager
-    def held_atomic_output(path, tmp=None):
-        with atomic_output(path, tmp) as tmp_path:
+    def held_atomic_output(path, tmp=None, **options):
+        with atomic_output(path, tmp, **options) as tmp_path:
             yield tmp_path
             if hold == "-":
                 with marker.open("a", encoding="utf-8") as log:

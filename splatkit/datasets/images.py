@@ -233,8 +233,7 @@ def load_mask(path, size: tuple[int, int] | None = None) -> np.ndarray:
 
 def _atomic_save(path, img: Image.Image) -> None:
     path = Path(path)
-    suffix = path.suffix or ".png"
-    with atomic_output(path, path.with_name(f".{path.stem}.tmp{suffix}")) as tmp:
+    with atomic_output(path, keep_suffix=True) as tmp:
         img.save(tmp, format=None if path.suffix else "PNG")
 
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from splatkit.eval import THRESHOLD
+from splatkit.io import atomic_output
 from splatkit.notebook.runs import Run
 from splatkit.notebook.settings import Settings, shown
 
@@ -177,9 +177,7 @@ def pointcloud_figure(pointcloud_ply, lineset_ply, true_boxes=None, *, views=((9
 def save_figure(fig, s: Settings, suffix: str = "") -> Path:
     """Save ``fig`` as ``<s.figures>/<s.name><suffix>.png`` (``figures/`` only in full mode) and return the path."""
     path = s.figures / f"{s.name}{suffix}.png"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=130, bbox_inches="tight")
-    os.replace(tmp, path)
+    with atomic_output(path, keep_suffix=True) as tmp:
+        fig.savefig(tmp, dpi=130, bbox_inches="tight")
     print(f"figure: {shown(path)}")
     return path

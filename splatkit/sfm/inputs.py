@@ -150,6 +150,6 @@ def stage_photo(src, dest) -> Path:
     if exif:
         exif.pop(ORIENTATION_TAG, None)
         options["exif"] = exif.tobytes()
-    with atomic_output(dest, dest.with_name(f".{dest.stem}.tmp{dest.suffix}")) as tmp:
+    with atomic_output(dest, keep_suffix=True) as tmp:
         upright_rgb8(img).save(tmp, format=out_fmt, **options)
     return dest

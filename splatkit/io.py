@@ -65,9 +65,9 @@ def atomic_output(path: str | os.PathLike, tmp: str | os.PathLike | None = None,
     tmp : path, optional
         The temporary name (beside ``path``); ``path`` + ``.tmp`` by default.
     keep_suffix : bool
-        Write through ``.<stem>.<pid>.tmp<suffix>`` beside ``path`` instead: hidden, this process's
-        own, and with ``path``'s suffix, for writers that pick the format from it (Pillow,
-        matplotlib, Open3D).
+        Write through ``.<stem>.tmp<suffix>`` beside ``path`` instead: hidden, and with ``path``'s
+        suffix, for writers that pick the format from it (Pillow, matplotlib, Open3D). One name per
+        file, so the next write of a file replaces what a killed one left behind.
 
     Yields
     ------
@@ -84,7 +84,7 @@ def atomic_output(path: str | os.PathLike, tmp: str | os.PathLike | None = None,
     if tmp is not None:
         tmp = Path(tmp)
     elif keep_suffix:
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+        tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     else:
         tmp = path.with_name(path.name + ".tmp")
     try:

@@ -121,11 +121,12 @@ def test_read_only_folder(tmp_path):
     assert json.loads(path.read_text()) == {"a": 1}
 
 
-def test_keep_suffix_writes_through_a_hidden_name_of_this_process(tmp_path):
-    """Writers that pick the format from the suffix get it; the name is hidden and this process's own."""
+def test_keep_suffix_writes_through_a_hidden_name_with_the_suffix(tmp_path):
+    """Writers that pick the format from the suffix get it; the name is hidden, and a failed write leaves
+    neither it nor a changed file."""
     target = tmp_path / "figure.png"
     with atomic_io.atomic_output(target, keep_suffix=True) as tmp:
-        assert tmp.parent == tmp_path and tmp.name == f".figure.{os.getpid()}.tmp.png"
+        assert tmp.parent == tmp_path and tmp.name == ".figure.tmp.png"
         tmp.write_bytes(b"png")
     assert target.read_bytes() == b"png" and [p.name for p in tmp_path.iterdir()] == ["figure.png"]
     with pytest.raises(RuntimeError), atomic_io.atomic_output(target, keep_suffix=True) as tmp:

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 
+import pandas as pd
 import pytest
 
-from splatkit.bench.detect import bench_detect, markdown_table
+from splatkit.bench.baseline import REPO, checkout, config_toml
+from splatkit.bench.detect import CURRENT, bench_detect, markdown_table, speed_ratios
 from splatkit.change import DetectConfig
-from splatkit.errors import MissingInputError
+from splatkit.errors import ConfigError, MissingInputError
 
 
 @pytest.fixture(scope="module")
@@ -63,3 +65,43 @@ def test_table_and_markdown(bench):
 def test_missing_instance_is_named(tmp_path):
     with pytest.raises(MissingInputError, match="nope"):
         bench_detect([tmp_path / "nope"], tmp_path / "runs", DetectConfig(ref_iterations=1))
+
+
+def test_speed_ratios_pair_each_instance_with_its_baseline_run():
+    table = pd.DataFrame([
+        {"instance": "A/1", "code": CURRENT, "wall_s": 100.0, "reference_s": 50.0, "final_method": "full",
+         "miou full": 0.50},
+        {"instance": "A/1", "code": "baseline abc", "wall_s": 250.0, "reference_s": 200.0, "final_method": "full",
+         "miou full": 0.49},
+        {"instance": "B/1", "code": "baseline abc", "wall_s": 90.0, "reference_s": 30.0, "final_method": "full",
+         "miou full": 0.40},
+        {"instance": "B/1", "code": CURRENT, "wall_s": 60.0, "reference_s": 20.0, "final_method": "full",
+         "miou full": 0.40},
+    ])
+    ratios = speed_ratios(table).set_index("instance")
+    assert ratios.loc["A/1", "wall speed-up"] == pytest.approx(2.5)
+    assert ratios.loc["A/1", "reference speed-up"] == pytest.approx(4.0)
+    assert ratios.loc["B/1", "wall speed-up"] == pytest.approx(1.5)
+    assert ratios.loc["A/1", "final mIoU current - baseline"] == pytest.approx(0.01)
+    assert speed_ratios(table[table["code"] == CURRENT]).empty
+
+
+@pytest.mark.skipif(not (REPO / ".git").exists(), reason="needs a git checkout")
+def test_baseline_config_keeps_only_the_fields_the_revision_knows(tmp_path):
+    """HEAD knows every field of its own DetectConfig; the TOML reads back to the same configuration."""
+    config = DetectConfig(ref_iterations=123, relight="gain", max_gaussians=None)
+    with checkout("HEAD") as (tree, commit):
+        assert (tree / "splatkit" / "__init__.py").is_file() and len(commit) == 40
+        text, missing = config_toml(config, tree)
+    assert not tree.exists()  # the worktree is removed
+    assert missing == []
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    assert DetectConfig.from_toml(path) == config
+
+
+@pytest.mark.skipif(not (REPO / ".git").exists(), reason="needs a git checkout")
+def test_unknown_baseline_revision_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="no-such-rev"):
+        with checkout("no-such-rev"):
+            pass

@@ -15,11 +15,13 @@ in its own child process (``multiprocessing`` spawn), so that every run pays its
 * the resolved device and rasterizer backend, and the load average before / after.
 
 The JSON carries :func:`splatkit.provenance.provenance` of the configuration; a markdown table is
-written next to it.
+written next to it. ``--baseline REV`` measures every instance with the code of git revision REV
+too, back to back with the current code, and tabulates the speed-ups (:func:`speed_ratios`).
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 import resource
@@ -43,8 +45,12 @@ AUTHORS_SECONDS = 479
 
 
 def bench_detect(instances: Sequence[str | os.PathLike], out: str | os.PathLike, config: DetectConfig, *,
-                 json_path: str | os.PathLike | None = None) -> pd.DataFrame:
+                 json_path: str | os.PathLike | None = None, baseline: str | None = None) -> pd.DataFrame:
     """Run and measure the detection of each instance, each in a fresh process and run folder.
+
+    With ``baseline``, every instance is also run with the code of that git revision
+    (:mod:`splatkit.bench.baseline`), the two runs back to back and in alternating order, after one
+    short warm-up run of each code (numba compiles or loads its kernels there, not in a measured run).
 
     Parameters
     ----------
@@ -56,11 +62,14 @@ def bench_detect(instances: Sequence[str | os.PathLike], out: str | os.PathLike,
         The run's settings (device, backend and iteration counts included).
     json_path : path, optional
         Where to write the JSON (results + provenance); ``.md`` next to it gets the table.
+    baseline : str, optional
+        A git revision (commit, tag, branch) to measure beside the current code; its runs go to
+        ``OUT/baseline/``.
 
     Returns
     -------
     pandas.DataFrame
-        One row per instance (see :func:`flat_row` for the columns).
+        One row per instance and code (see :func:`flat_row` for the columns).
     """
     from splatkit.errors import MissingInputError
 
@@ -69,11 +78,57 @@ def bench_detect(instances: Sequence[str | os.PathLike], out: str | os.PathLike,
     if missing:
         raise MissingInputError(f"bench detect: instance folder(s) not found: {', '.join(missing)} "
                                 "(generate the synthetic suite with `splatkit synth --out datasets/synth-paslcd`)")
-    rows = [measure_instance(d, Path(out) / _run_name(d), config) for d in dirs]
+    out = Path(out)
+    compared: dict[str, Any] | None = None
+    if baseline is None:
+        rows = [{**measure_instance(d, out / _run_name(d), config), "code": CURRENT} for d in dirs]
+    else:
+        rows, compared = _with_baseline(dirs, out, config, baseline)
     table = pd.DataFrame([flat_row(r) for r in rows])
     if json_path is not None:
-        _write(Path(json_path), rows, table, config)
+        _write(Path(json_path), rows, table, config, compared)
     return table
+
+
+#: The ``code`` of the rows measured with the code running this benchmark.
+CURRENT = "current"
+#: Iterations of each stage in the warm-up runs before a comparison.
+WARM_UP_ITERATIONS = 3
+
+
+def _with_baseline(dirs: list[Path], out: Path, config: DetectConfig, rev: str) -> tuple[list[dict], dict]:
+    """Rows of the current code and of revision ``rev`` per instance, and what was compared."""
+    from dataclasses import replace
+
+    from splatkit.bench.baseline import checkout, config_toml, run_cli
+    from splatkit.io import write_text_atomic
+
+    with checkout(rev) as (tree, commit):
+        toml, missing = config_toml(config, tree)
+        config_path = write_text_atomic(out.resolve() / "baseline" / "config.toml", toml)
+        code = f"baseline {commit[:12]}"
+
+        def baseline_run(d: Path, run_dir: Path, options: Sequence[str]) -> dict[str, Any]:
+            result = run_dir.parent / f"{run_dir.name}.json"
+            run_cli(tree, ["bench", "detect", "--instances", str(d.resolve()), "--out", str(run_dir.parent.resolve()),
+                           "--json", str(result.resolve()), "--config", str(config_path), "--quiet", *options])
+            (row,) = json.loads(result.read_text(encoding="utf-8"))["results"]
+            return {**row, "code": code, "git_commit": commit}
+
+        n = WARM_UP_ITERATIONS
+        measure_instance(dirs[0], out / "warm_up" / "current",
+                         replace(config, ref_iterations=n, change_iterations=n, aug_iterations=n))
+        baseline_run(dirs[0], out / "warm_up" / _run_name(dirs[0]),
+                     [f"--ref-iters={n}", f"--change-iters={n}", f"--aug-iters={n}"])
+        rows: list[dict] = []
+        for i, d in enumerate(dirs):
+            for which in (CURRENT, code) if i % 2 == 0 else (code, CURRENT):
+                if which == CURRENT:
+                    rows.append({**measure_instance(d, out / _run_name(d), config), "code": CURRENT})
+                else:
+                    rows.append(baseline_run(d, out / "baseline" / _run_name(d), []))
+        shutil.rmtree(out / "warm_up", ignore_errors=True)
+    return rows, {"rev": rev, "commit": commit, "code": code, "fields_not_in_baseline": missing}
 
 
 def measure_instance(instance_dir: Path, run_dir: Path, config: DetectConfig) -> dict[str, Any]:
@@ -130,7 +185,8 @@ def _child_run(instance_dir: str, run_dir: str, config: DetectConfig) -> dict[st
 
 def flat_row(row: dict[str, Any]) -> dict[str, Any]:
     """The table row of one measurement: times, memory, and ``miou <method>`` / ``mf1 <method>`` columns."""
-    flat = {k: row[k] for k in ("instance", "device", "backend", "wall_s", "peak_rss_mib", "n_gaussians")}
+    flat = {"instance": row["instance"], "code": row.get("code", CURRENT),
+            **{k: row[k] for k in ("device", "backend", "wall_s", "peak_rss_mib", "n_gaussians")}}
     flat.update({f"{stage}_s": s for stage, s in row["stage_seconds"].items()})
     flat.update({f"{stage}_ms_per_step": ms for stage, ms in row["ms_per_step"].items()})
     for m in row["methods"]:
@@ -147,7 +203,7 @@ def markdown_table(table: pd.DataFrame) -> str:
 
     if table.empty:
         return "(no instances)"
-    cols = ["instance", "device", "backend", "wall_s", *[f"{s}_s" for s in ("reference", "candidates", "change",
+    cols = ["instance", "code", "device", "backend", "wall_s", *[f"{s}_s" for s in ("reference", "candidates", "change",
                                                                              "augment", "render")],
             *[f"{s}_ms_per_step" for s in STEP_STAGES], "peak_rss_mib"]
     final = table["final_method"].iloc[0] if "final_method" in table else None
@@ -159,18 +215,46 @@ def markdown_table(table: pd.DataFrame) -> str:
     return to_markdown(shown)
 
 
-def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConfig) -> None:
+def speed_ratios(table: pd.DataFrame) -> pd.DataFrame:
+    """Per instance, the baseline's seconds over the current code's (wall and each stage) and the mIoU shift.
+
+    Empty when the table has no baseline rows.
+    """
+    base = table[table["code"] != CURRENT]
+    rows = []
+    for instance, ours in table[table["code"] == CURRENT].groupby("instance", sort=False):
+        theirs = base[base["instance"] == instance]
+        if theirs.empty:
+            continue
+        a, b = ours.iloc[0], theirs.iloc[0]
+        row = {"instance": instance, "wall speed-up": b["wall_s"] / a["wall_s"]}
+        for stage in ("reference", "candidates", "change", "augment"):
+            col = f"{stage}_s"
+            if col in table and a[col] > 0:
+                row[f"{stage} speed-up"] = b[col] / a[col]
+        final = a.get("final_method")
+        if isinstance(final, str) and f"miou {final}" in table:
+            row["final mIoU current - baseline"] = a[f"miou {final}"] - b[f"miou {final}"]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConfig,
+           compared: dict[str, Any] | None = None) -> None:
     from splatkit.io import write_json_atomic, write_text_atomic
     from splatkit.provenance import provenance
 
     prov = provenance(config)
     iterations = {stage: getattr(config, field) for stage, field in STEP_STAGES.items()}
-    settings = {"iterations": iterations,
-                "device": config.device, "backend": config.backend, "downscale": config.downscale,
-                "authors_seconds_per_instance": AUTHORS_SECONDS}
+    settings: dict[str, Any] = {"iterations": iterations,
+                                "device": config.device, "backend": config.backend, "downscale": config.downscale,
+                                "authors_seconds_per_instance": AUTHORS_SECONDS}
+    if compared is not None:
+        settings["baseline"] = compared
     write_json_atomic(path, {"benchmark": "detect", "settings": settings, "results": rows, "provenance": prov,
                              "git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"]})
-    load = ", ".join(f"{r['instance']}: {_fmt(r['load_1min'][0])} / {_fmt(r['load_1min'][1])}" for r in rows)
+    load = ", ".join(f"{r['instance']} ({r.get('code', CURRENT)}): {_fmt(r['load_1min'][0])} / "
+                     f"{_fmt(r['load_1min'][1])}" for r in rows)
     commit = prov.get("git_commit") or "unknown"
     lines = [
         "# Detection run per instance (fresh process and run folder each)", "",
@@ -185,6 +269,17 @@ def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConf
         "on a GPU.", "",
         f"Load average (1 min) before / after each instance: {load}.",
     ]
+    if compared is not None:
+        from splatkit.eval import to_markdown
+
+        ratios = speed_ratios(table)
+        lines += ["", f"## Against the baseline {compared['commit'][:12]} (`--baseline {compared['rev']}`)", "",
+                  "Both codes run back to back per instance, in alternating order, after one warm-up run of each. "
+                  "Speed-up = baseline seconds / current seconds.", "",
+                  to_markdown(ratios.round(3)) if not ratios.empty else "(no pairs)"]
+        if compared["fields_not_in_baseline"]:
+            lines += ["", "Settings the baseline does not have (its runs behave as that revision always did): "
+                      + ", ".join(compared["fields_not_in_baseline"]) + "."]
     write_text_atomic(path.with_suffix(".md"), "\n".join(lines) + "\n")
 
 
@@ -216,4 +311,5 @@ def _cpu_name() -> str:
     return f"{platform.processor() or platform.machine()} x{os.cpu_count()}"
 
 
-__all__ = ["bench_detect", "measure_instance", "flat_row", "markdown_table", "DEFAULT_INSTANCES"]
+__all__ = ["bench_detect", "measure_instance", "flat_row", "markdown_table", "speed_ratios", "DEFAULT_INSTANCES",
+           "CURRENT"]

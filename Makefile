@@ -29,7 +29,7 @@ lab: env
 	$(BIN)/jupyter lab --notebook-dir=notebooks
 
 # Every notebook in full mode (figures to figures/, executed copies to notebooks/executed/). Starts from
-# the runs of the README's suite benchmark in runs/suite_ds2_interp_seeds when they exist (SPLATKIT_SUITE_RUNS).
+# the runs of the README's suite benchmark in runs/suite when they exist (SPLATKIT_SUITE_RUNS).
 notebooks: env
 	MPLBACKEND=agg $(BIN)/python notebooks/make_notebooks.py --execute notebooks/executed
 

@@ -12,11 +12,12 @@ Modes (:data:`RELIGHT_MODES`):
 - ``"none"``: the paper (no relighting).
 - ``"affine"``: one affine colour transform per image, ``A_b · rgb + t_b`` (3x3 + 3), fitted to
   each photo: the light's colour and the ambient level, not moved shadows.
-- ``"gain"``: one grey shading gain per Gaussian, ``c_i -> g_i · c_i``, shared by every view and
-  piecewise smooth over neighbouring Gaussians (``RelightConfig.smoothness``), plus the per-image
-  affine. A moved shadow or changed shading is a per-surface brightness factor that
-  every view agrees on; a recolour (another hue) cannot be made by a grey gain, and an added or
-  removed object asks the surface behind it for different gains in different views.
+- ``"gain"`` (the default of ``DetectConfig.relight``): one grey shading gain per Gaussian,
+  ``c_i -> g_i · c_i``, shared by every view and piecewise smooth over neighbouring Gaussians
+  (``RelightConfig.smoothness``), plus the per-image affine. A moved shadow or changed shading is a
+  per-surface brightness factor that every view agrees on; a recolour (another hue) cannot be made by
+  a grey gain, and an added or removed object asks the surface behind it for different gains in
+  different views. The fit still absorbs part of real changes, decals most (``DetectConfig.relight``).
 - ``"sh"``: a free colour offset per Gaussian (its degree-0 SH coefficient) plus the per-image
   affine: fits shading in any colour, and therefore also absorbs recolours and decals.
 

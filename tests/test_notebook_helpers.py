@@ -29,7 +29,7 @@ def test_full_mode_uses_the_suite_benchmark_settings_and_its_runs(fake_repo, tmp
     c = s.config
     assert (c.ref_iterations, c.change_iterations, c.aug_iterations) == nb.FULL_ITERATIONS == (1500, 750, 500)
     assert c.max_gaussians == nb.FULL_MAX_GAUSSIANS == 30000
-    assert s.suite_runs == (fake_repo / "runs" / "suite_ds2_interp_seeds").resolve()
+    assert s.suite_runs == (fake_repo / "runs" / "suite").resolve()
     assert s.figures == fake_repo / "figures"
     other = tmp_path / "elsewhere"
     other.mkdir()

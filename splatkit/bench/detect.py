@@ -113,7 +113,8 @@ def _with_baseline(dirs: list[Path], out: Path, config: DetectConfig, rev: str) 
             run_cli(tree, ["bench", "detect", "--instances", str(d.resolve()), "--out", str(run_dir.parent.resolve()),
                            "--json", str(result.resolve()), "--config", str(config_path), "--quiet", *options])
             (row,) = json.loads(result.read_text(encoding="utf-8"))["results"]
-            return {**row, "code": code, "git_commit": commit}
+            # the paths as the caller gave them (the worktree's run needed them absolute)
+            return {**row, "instance_dir": str(d), "run_dir": str(run_dir), "code": code, "git_commit": commit}
 
         n = WARM_UP_ITERATIONS
         measure_instance(dirs[0], out / "warm_up" / "current",

@@ -167,12 +167,15 @@ class DetectConfig:
         Learning rate of c̃. ``None``: the paper's (SH dc lr / 20 = 1.25e-4) times
         ``max(1, 6000 / (change_iterations + aug_iterations))``, which keeps c̃'s reach at the paper's
         6000 change steps when a run has fewer.
-    relight : {"none", "affine", "gain", "sh"}
+    relight : {"gain", "none", "affine", "sh"}
         Relight the rendered model to the lighting of the photos it is compared with before the candidate
-        masks (:mod:`splatkit.relight`; geometry frozen, a robust loss): ``"none"`` is the paper's. Off by
-        default until measured under same and mild lighting too: on the suite's 10 harsh-relighting
-        instances ``"gain"`` raises the final mIoU from 0.367 to 0.385 (8 of 10 scenes;
-        ``benchmarks/results/suite_harsh_relight_gain``).
+        masks (:mod:`splatkit.relight`; geometry frozen, a robust loss). ``"none"`` is the paper's; the
+        default ``"gain"`` differs from it because the synthetic suite measures it better: final mIoU
+        0.381 -> 0.404 on the 20 PASLCD-like instances (same lighting 0.409 -> 0.405, other lighting
+        0.353 -> 0.402) and 0.367 -> 0.385 under the harsh relighting (``benchmarks/results/suite`` vs
+        ``benchmarks/results/suite_ds2_interpolated_seeds``), by far fewer false positives; it lowers the
+        recall of every change type, of decals most (removed decals 0.55 -> 0.22), so ``"none"`` suits
+        changes of paint and labels (``benchmarks/results/change_types``).
     sh_degree : int
         SH degree of the RGB colours, 0..3.
     init_points : {"interpolated", "sparse", "auto"}
@@ -211,7 +214,7 @@ class DetectConfig:
     change_schedule: ChangeSchedule = "restart"
     hull_seeds: bool = True
     change_lr: float | None = None
-    relight: Relight = "none"
+    relight: Relight = "gain"
     sh_degree: int = 3
     init_points: InitPoints = "interpolated"
     max_gaussians: int | Literal["auto"] | None = "auto"

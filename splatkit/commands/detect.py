@@ -48,7 +48,7 @@ _METHOD_FLAGS: list[tuple[tuple[str, ...], str, dict]] = [
                                                      "reference pixel) or none (unlimited, as 3DGS)"}),
     (("--relight",), "relight", {"choices": ["none", "affine", "gain", "sh"],
                                  "help": "relight the rendered model to the photos' lighting before comparing "
-                                         "(default none, the paper's; see splatkit.relight)"}),
+                                         "(default gain; none is the paper's; see splatkit.relight)"}),
     (("--seed",), "seed", {"type": int, "help": "seed of every random choice (default 0)"}),
     (("--backend",), "backend", {"choices": BACKENDS, "help": "rasterizer (default auto)"}),
     (("--device",), "device", {"choices": DEVICES, "help": "where tensors live (default cpu)"}),

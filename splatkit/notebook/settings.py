@@ -15,7 +15,7 @@ Environment variables
 ``SPLATKIT_ITERATIONS=REF,CHANGE,AUG``
     Iterations of the full-mode runs (default :data:`FULL_ITERATIONS`; the paper's are 7000,3000,3000).
 ``SPLATKIT_SUITE_RUNS=DIR``
-    A ``splatkit bench suite`` output made with the full-mode settings (default ``<repo>/runs/suite_ds2_interp_seeds``,
+    A ``splatkit bench suite`` output made with the full-mode settings (default ``<repo>/runs/suite``,
     the README's suite command). Full-mode runs start from its stage caches (hard links), so the notebooks
     do not retrain what the benchmark trained; ``none`` turns this off, and a folder that does not exist
     is ignored with a warning.
@@ -43,7 +43,7 @@ RUNS_ENV = "SPLATKIT_NOTEBOOK_RUNS"
 ITERATIONS_ENV = "SPLATKIT_ITERATIONS"
 SUITE_RUNS_ENV = "SPLATKIT_SUITE_RUNS"
 #: The README's suite benchmark output (its command's ``--out``), relative to the repository root.
-DEFAULT_SUITE_RUNS = "runs/suite_ds2_interp_seeds"
+DEFAULT_SUITE_RUNS = "runs/suite"
 #: (reference, change, augmentation) iterations of smoke runs.
 SMOKE_ITERATIONS = (60, 30, 20)
 #: Full-mode default on a CPU, the suite benchmark's: fewer than the paper's 7000 / 3000 / 3000

@@ -33,7 +33,7 @@ def _benchmarks() -> dict[str, ModuleType]:
     for info in pkgutil.iter_modules(__path__):
         module = importlib.import_module(f"{__name__}.{info.name}")
         if all(hasattr(module, a) for a in _HOOKS):
-            found[info.name] = module
+            found[info.name.replace("_", "-")] = module  # module change_types: splatkit bench change-types
     return found
 
 

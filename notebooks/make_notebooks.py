@@ -339,6 +339,20 @@ def build(name: str) -> nbformat.NotebookNode:
     return nb
 
 
+def without_repo_root(nb):
+    """``nb`` with the repository's absolute path removed from every output (paths read relative to the
+    repository root), so an executed notebook does not record the machine it ran on."""
+    root = str(HERE.parent) + "/"
+    for cell in nb.cells:
+        for output in cell.get("outputs", []):
+            if "text" in output:
+                output["text"] = output["text"].replace(root, "")
+            for kind, value in output.get("data", {}).items():
+                if kind.startswith("text/") and isinstance(value, str):
+                    output["data"][kind] = value.replace(root, "")
+    return nb
+
+
 def execute(names: list[str], out: Path, timeout: int = 4 * 3600) -> None:
     """Run notebooks ``names`` top to bottom in this interpreter's kernel and write them, with their outputs,
     to ``out/<name>.ipynb`` (full mode unless ``SPLATKIT_SMOKE`` is set; figures go to ``figures/``)."""
@@ -356,7 +370,7 @@ def execute(names: list[str], out: Path, timeout: int = 4 * 3600) -> None:
         print(f"[{name}] running ...", flush=True)
         nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3", km=km,
                                 resources={"metadata": {"path": str(HERE)}}).execute()
-        (out / f"{name}.ipynb").write_text(nbformat.writes(nb) + "\n")
+        (out / f"{name}.ipynb").write_text(nbformat.writes(without_repo_root(nb)) + "\n")
         print(f"[{name}] done in {time.perf_counter() - start:.0f} s -> {out / f'{name}.ipynb'}", flush=True)
 
 

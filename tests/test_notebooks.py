@@ -70,3 +70,16 @@ def test_notebook_runs_in_smoke_mode(name, smoke_env):
     assert f"splatkit notebook {name}" in banner and "SMOKE" in banner and str(smoke_env) in banner
     figure = "07_dataset_stats_area.png" if name == "07_dataset_stats" else f"{name}.png"
     assert (smoke_env / "figures" / figure).is_file()  # smoke mode writes figures to the tmp folder only
+
+
+def test_executed_notebooks_do_not_record_the_repository_path():
+    from make_notebooks import HERE, without_repo_root
+
+    root = str(HERE.parent)
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("x", outputs=[
+        nbformat.v4.new_output("stream", name="stdout", text=f"figure: {root}/figures/a.png\n"),
+        nbformat.v4.new_output("execute_result", data={"text/plain": f"PosixPath('{root}/figures/a.png')"}),
+    ])])
+    outputs = without_repo_root(nb).cells[0].outputs
+    assert outputs[0]["text"] == "figure: figures/a.png\n"
+    assert outputs[1]["data"]["text/plain"] == "PosixPath('figures/a.png')"

@@ -85,23 +85,17 @@ def config_toml(config: Any, tree: Path) -> tuple[str, list[str]]:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
 
+    from splatkit.change.config import toml_value
+
     known = tomllib.loads(run_cli(tree, ["detect", "--print-config"]).stdout)
     ours = tomllib.loads(config.to_toml())
     missing = sorted(set(ours) - set(known))
     kept = {k: v for k, v in ours.items() if k in known}
-    lines = [f"{k} = {_toml(v)}" for k, v in kept.items() if not isinstance(v, dict)]
+    lines = [f"{k} = {toml_value(v)}" for k, v in kept.items() if not isinstance(v, dict)]
     for name, table in ((k, v) for k, v in kept.items() if isinstance(v, dict)):
         missing += [f"{name}.{k}" for k in table if k not in known[name]]
-        lines += [f"\n[{name}]"] + [f"{k} = {_toml(v)}" for k, v in table.items() if k in known[name]]
+        lines += [f"\n[{name}]"] + [f"{k} = {toml_value(v)}" for k, v in table.items() if k in known[name]]
     return "\n".join(lines) + "\n", missing
-
-
-def _toml(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    return '"' + str(value).replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
 __all__ = ["checkout", "run_cli", "config_toml", "REPO"]

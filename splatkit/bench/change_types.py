@@ -62,14 +62,10 @@ def _resized(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize(size, Image.Resampling.NEAREST)) > 127
 
 
-def _predicted(path: Path) -> np.ndarray:
-    from PIL import Image
-
-    return np.asarray(Image.open(path).convert("L")) > 127
-
-
 def run_recall(run_dir: str | Path, instance_dir: str | Path, suite: str = "paslcd-like") -> list[dict[str, Any]]:
     """Per change type and method of one run: ``n_pixels`` (true) and ``n_found`` (marked by the method)."""
+    from splatkit.datasets.images import load_mask
+
     run_dir = Path(run_dir)
     counts: dict[tuple[str, str], list[int]] = {}
     for view, per_change in change_pixels(instance_dir, suite).items():
@@ -77,7 +73,7 @@ def run_recall(run_dir: str | Path, instance_dir: str | Path, suite: str = "pasl
             path = run_dir / folder / f"{Path(view).stem}.png"
             if not path.is_file():
                 continue
-            pred = _predicted(path)
+            pred = load_mask(path)
             for kind, pixels in per_change:
                 pixels = _resized(pixels, pred.shape[::-1])
                 c = counts.setdefault((kind, method), [0, 0])

@@ -375,13 +375,14 @@ class DetectConfig:
             if dataclasses.is_dataclass(value):
                 assert not isinstance(value, type)  # a field value, not a class
                 tables.append(f"\n[{f.name}]")
-                tables += [f"{k} = {_toml_value(v)}" for k, v in dataclasses.asdict(value).items()]
+                tables += [f"{k} = {toml_value(v)}" for k, v in dataclasses.asdict(value).items()]
             else:
-                lines.append(f"{f.name} = {_toml_value(value)}")
+                lines.append(f"{f.name} = {toml_value(value)}")
         return "\n".join(lines + tables) + "\n"
 
 
-def _toml_value(value: Any) -> str:
+def toml_value(value: Any) -> str:
+    """``value`` as a TOML literal; ``None`` is written ``"none"``, which :meth:`DetectConfig.from_toml` reads back."""
     if value is None:
         return '"none"'
     if isinstance(value, bool):

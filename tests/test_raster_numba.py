@@ -230,6 +230,45 @@ def test_numba_binning_equals_torch_binning(size):
     assert len(out.gaussian_ids) == 0 and torch.equal(out.tile_ranges, ref.tile_ranges)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_depth_order_is_torchs_stable_order(dtype):
+    """Ties, signed zeros, infinities and NaNs (of both signs) land where torch's stable sort puts them."""
+    rng = np.random.default_rng(5)
+    specials = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, -np.nan, 3.0, -3.0])
+    cases = [rng.normal(4.0, 3.0, 2000), rng.integers(-4, 4, 2000).astype(float), rng.uniform(1.0, 1.01, 2000),
+             rng.choice(specials, 500), np.zeros(0), np.array([2.0])]
+    mixed = rng.normal(4.0, 3.0, 1000)
+    mixed[rng.integers(0, 1000, 200)] = rng.choice(specials, 200)
+    for depths in (*cases, mixed):
+        depths = depths.astype(dtype)
+        expected = torch.sort(torch.from_numpy(depths), stable=True).indices.numpy()
+        np.testing.assert_array_equal(numba_backend.depth_order(depths), expected)
+
+
+def test_span_of_an_infinite_or_huge_extent_is_the_whole_range():
+    """A degenerate conic gets the whole tile (its pixels' own tests decide), not an overflowed empty range."""
+    assert numba_backend._span(5.0 - np.inf, 5.0 + np.inf, 16, 16) == (0, 16)
+    assert numba_backend._span(-1e30, 1e30, 32, 13) == (0, 13)
+    assert numba_backend._span(3.2, 7.9, 0, 16) == (3, 8)  # centres 3.5 .. 7.5
+    assert numba_backend._span(20.0, 30.0, 0, 16)[0] >= 16  # empty, right of the range
+
+
+def test_two_renders_before_one_backward_keep_their_own_saved_state():
+    """Each forward keeps its own saved falloffs: two renders of one model, one backward, as torch's."""
+    g, cam = scene(n=200, seed=21, dtype=torch.float64)
+    cam2 = Camera(28.0, 31.0, 20.0, 12.0, 41, 27, np.eye(3), np.array([0.05, -0.02, 0.1]))
+    grads = {}
+    for backend in ("torch", "numba"):
+        gg = g.detach()
+        for t in gg.tensors().values():
+            t.requires_grad_(True)
+        outs = [rasterize(gg, c, extra={"change": change_stream(gg, c)}, backend=backend) for c in (cam, cam2)]
+        (random_loss(outs[0], seed=2) + random_loss(outs[1], seed=3)).backward()
+        grads[backend] = {k: v.grad for k, v in gg.tensors().items()}
+    for name, ref in grads["torch"].items():
+        torch.testing.assert_close(grads["numba"][name], ref, rtol=1e-4, atol=1e-6, msg=name)
+
+
 def test_backward_reuses_its_buffer_without_stale_values():
     """A big scene's backward, then a small one's: the reused gradient buffer must not leak rows."""
     big, cam_big = scene(n=500, seed=12)

@@ -8,14 +8,18 @@ changes *how* they are evaluated:
   depth-sorted Gaussians front to back and, for each, touches only the pixels of the tile inside
   its footprint -- the ellipse where ``o·exp(power) >= 1/255`` and ``power >= -4.5``, solved
   row by row (:func:`_footprint`, once per Gaussian and call; :func:`_row_span`) and padded by the rounding error of
-  ``power``, so the exact per-pixel tests still decide. Per-pixel state (transmittance,
+  ``power``, so the exact per-pixel tests still decide. Where gradients will be needed it stores
+  every ``exp(power)`` it evaluates, in one block per intersection (the cells of the Gaussian's
+  pixel box in the tile), for the backward. Per-pixel state (transmittance,
   accumulated colour, "done" flags) of both streams lives in small per-tile arrays; a tile stops
   as soon as every pixel of both streams has stopped. It keeps, per pixel, the final
   transmittance and the index of the Gaussian where the pixel stopped -- everything the
   backward needs; nothing of size (pixels x Gaussians).
 * **Backward** (:func:`_backward_kernel`), again parallel over tiles, walks each tile back to
   front from the final transmittance as 3DGS does (``T_i = T_{i+1} / (1 - α_i)``) with the
-  colour "behind" each Gaussian accumulated on the way. The tile's upstream gradients are copied
+  colour "behind" each Gaussian accumulated on the way. It reads the forward's stored falloffs
+  instead of evaluating ``exp`` again (the call was a third of its time; the values are the same
+  bits, and every pixel it visits the forward visited). The tile's upstream gradients are copied
   into one contiguous per-tile block first, and each Gaussian's colour gradients are summed in a
   small local vector that is written to its buffer row once (in the same order, so bit for bit
   the same sums): per-pixel read-modify-writes of the shared buffer, which the compiler cannot keep
@@ -82,26 +86,30 @@ def _footprint(a, b, c, opacity, eps):
     i.e. inside the ellipse ``dᵀQd <= 2 level`` with ``level = min(4.5, ln(255 o))``. The level is
     padded by the rounding error of ``power`` in the inputs' dtype (``eps`` times the size of its
     terms at the ellipse's extremes) so the pruning never drops a pixel the exact per-pixel tests
-    would keep. Returns ``(2 level, ex, ey)``; ``ex < 0`` means nothing is seen, ``ex = inf`` a
+    would keep. Returns ``(ex, ey, w0, w1, shear)``: the half-extents of the padded ellipse and
+    the terms of its row half-width ``sqrt(w0 - w1 dy²)`` about the centre ``mx - shear·dy`` of
+    the row at offset ``dy`` (:func:`_row_span`). ``ex < 0`` means nothing is seen, ``ex = inf`` a
     degenerate conic (non-positive determinant after rounding) that gets the whole tile.
     Float64: it only prunes.
     """
     a, b, c, opacity = np.float64(a), np.float64(b), np.float64(c), np.float64(opacity)
     if not (opacity * 255.0 >= 1.0 - 1e-6):
-        return 0.0, -1.0, -1.0
+        return -1.0, -1.0, 0.0, 0.0, 0.0
     level = min(-POWER_MIN, math.log(255.0 * opacity))
     det = a * c - b * b
     if not (det > 0.0) or not (a > 0.0) or not (c > 0.0):
-        return 0.0, np.inf, np.inf
+        return np.inf, np.inf, 0.0, 0.0, 0.0
     ex2, ey2 = 2.0 * level * c / det, 2.0 * level * a / det
     terms = a * ex2 + c * ey2 + 2.0 * abs(b) * math.sqrt(ex2 * ey2)
     two_level = 2.0 * (level + 1e-4 + 8.0 * eps * terms)
-    return two_level, math.sqrt(two_level * c / det), math.sqrt(two_level * a / det)
+    ex, ey = math.sqrt(two_level * c / det), math.sqrt(two_level * a / det)
+    return ex, ey, two_level / a, det / (a * a), b / a
 
 
 @njit(parallel=True, **_JIT)
-def _footprints_kernel(conics, opacities, x_opacities, has_extra, eps, out):
-    """:func:`_footprint` of every Gaussian into ``out`` (N, 3) float64: ``(2 level, ex, ey)``.
+def _footprints_kernel(means2d, conics, opacities, x_opacities, has_extra, eps, out, boxes):
+    """:func:`_footprint` of every Gaussian into ``out`` (N, 5) float64: ``(ex, ey, w0, w1, shear)``,
+    and its pixel box into ``boxes`` (N, 4) int64: columns ``[x0, x1)``, rows ``[y0, y1)``.
 
     Once per call, not once per (Gaussian, tile) pair: a Gaussian touches about three tiles, and the
     forward and the backward both read it.
@@ -109,30 +117,71 @@ def _footprints_kernel(conics, opacities, x_opacities, has_extra, eps, out):
     for g in prange(conics.shape[0]):
         o = opacities[g]
         xo = x_opacities[g] if has_extra else o
-        out[g, 0], out[g, 1], out[g, 2] = _footprint(conics[g, 0], conics[g, 1], conics[g, 2], max(o, xo), eps)
+        ex, ey, out[g, 2], out[g, 3], out[g, 4] = _footprint(conics[g, 0], conics[g, 1], conics[g, 2], max(o, xo), eps)
+        out[g, 0], out[g, 1] = ex, ey
+        if ex < 0.0:
+            boxes[g, 0] = boxes[g, 1] = boxes[g, 2] = boxes[g, 3] = 0
+        else:
+            boxes[g, 0], boxes[g, 1] = _span(means2d[g, 0] - ex, means2d[g, 0] + ex, 0, _NO_LIMIT)
+            boxes[g, 2], boxes[g, 3] = _span(means2d[g, 1] - ey, means2d[g, 1] + ey, 0, _NO_LIMIT)
+
+
+_NO_LIMIT = 1 << 40  # pixel coordinates are clamped far inside int64 before rounding
 
 
 @njit(**_JIT)
 def _span(lo, hi, start, size):
-    """Tile-local half-open index range of the pixel centres ``j + 0.5`` in ``[lo, hi]``."""
+    """Indices ``[j0, j1)`` (from ``start``, within ``[0, size)``) of the pixel centres ``j + 0.5`` in ``[lo, hi]``.
+
+    Infinite or huge bounds are clamped first (an infinite extent spans everything).
+    """
+    lo, hi = max(lo, -1e12), min(hi, 1e12)
     j0 = max(0, int(math.ceil(lo - 0.5)) - start)
     j1 = min(size, int(math.floor(hi - 0.5)) + 1 - start)
     return j0, max(j0, j1)
 
 
 @njit(**_JIT)
-def _row_span(a, b, c, two_level, mx, dy, tx0, tw):
+def _tile_box(boxes, g, tx0, ty0, tw, th):
+    """Tile-local rows ``[y0, y1)`` and columns ``[x0, x1)`` of Gaussian ``g``'s pixel box."""
+    x0, y0 = max(0, boxes[g, 0] - tx0), max(0, boxes[g, 2] - ty0)
+    x1, y1 = min(tw, boxes[g, 1] - tx0), min(th, boxes[g, 3] - ty0)
+    return y0, max(y0, y1), x0, max(x0, x1)
+
+
+@njit(parallel=True, **_JIT)
+def _falloff_offsets_kernel(gids, tile_ranges, tiles_x, width, height, footprints, boxes, sizes):
+    """``sizes[k + 1]``: the cells of intersection ``k``'s box in its tile (0 where nothing is seen).
+
+    Their running sum gives each intersection its block of the forward's saved falloffs.
+    """
+    for tile in prange(tile_ranges.shape[0] - 1):
+        tx0, ty0 = (tile % tiles_x) * TILE, (tile // tiles_x) * TILE
+        tw, th = min(TILE, width - tx0), min(TILE, height - ty0)
+        for k in range(tile_ranges[tile], tile_ranges[tile + 1]):
+            g = gids[k]
+            if footprints[g, 0] < 0.0:
+                sizes[k + 1] = 0
+                continue
+            y0, y1, x0, x1 = _tile_box(boxes, g, tx0, ty0, tw, th)
+            sizes[k + 1] = (y1 - y0) * (x1 - x0)
+
+
+@njit(**_JIT)
+def _row_span(footprints, g, mx, dy, tx0, x0, x1):
     """Tile-local columns of one pixel row (offset ``dy`` from the centre) inside the ellipse.
 
-    Solves ``a dx² + 2 b dy dx + c dy² <= 2 level`` for ``dx`` (float64, padded by 1e-6 px).
+    The solutions ``dx`` of ``a dx² + 2 b dy dx + c dy² <= 2 level`` (float64, padded by 1e-3 px; a row
+    just past the ellipse's extreme gets that padding alone), within the box's columns ``[x0, x1)``.
     """
-    a, b, c, dy = np.float64(a), np.float64(b), np.float64(c), np.float64(dy)
-    disc = (b * dy) ** 2 - a * (c * dy * dy - two_level)
-    if disc < 0.0:
-        return 0, 0
-    root = math.sqrt(disc)
-    centre = mx - b * dy / a
-    return _span(centre - root / a - 1e-6, centre + root / a + 1e-6, tx0, tw)
+    if footprints[g, 0] == np.inf:
+        return x0, x1
+    dy = np.float64(dy)
+    half_width = math.sqrt(max(footprints[g, 2] - footprints[g, 3] * dy * dy, 0.0)) + 1e-3
+    centre = mx - footprints[g, 4] * dy
+    lo, hi = _span(centre - half_width, centre + half_width, tx0, x1)
+    lo = max(lo, x0)
+    return lo, max(lo, hi)
 
 
 def _like(value, like):
@@ -160,8 +209,8 @@ _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 
 @njit(parallel=True, **_JIT)
 def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids, tile_ranges,
-                    tiles_x, pix_x, pix_y, background, consts, footprints,
-                    image, alpha, x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop):
+                    tiles_x, pix_x, pix_y, background, consts, footprints, boxes, falloff_offsets, save_falloffs,
+                    falloffs, image, alpha, x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop):
     """Front-to-back compositing of every tile; writes the outputs in place.
 
     Parameters
@@ -176,8 +225,12 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     pix_x (W,), pix_y (H,)
         Pixel-centre coordinates ``j + 0.5`` / ``i + 0.5`` in the dtype.
     background (C,) float64, consts (6,) dtype
-    footprints (N, 3) float64
+    footprints (N, 5) float64, boxes (N, 4) int64
         :func:`_footprints_kernel` of the Gaussians.
+    falloff_offsets (I + 1,) int64, save_falloffs : bool, falloffs (falloff_offsets[-1],) dtype
+        Where ``save_falloffs``, every ``exp(power)`` evaluated is stored in the block of its
+        intersection (cells of its tile box, :func:`_falloff_offsets_kernel`), so the backward reads
+        the same values instead of evaluating ``exp`` again (a third of the backward's time).
     image (H, W, C), alpha (H, W), x_image (H, W, E), x_alpha (H, W)
         Outputs in the dtype.
     t_end, x_t_end (H, W) float64; n_stop, x_n_stop (H, W) int32
@@ -214,17 +267,18 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             xo = x_opacities[g] if has_extra else o
-            two_level, ex, ey = footprints[g, 0], footprints[g, 1], footprints[g, 2]
-            if ex < 0.0:
+            if footprints[g, 0] < 0.0:
                 continue
             for ch in range(n_ch):
                 col[ch] = colors[g, ch]
             for ch in range(n_x):
                 x_col[ch] = x_values[g, ch]
-            y0, y1 = _span(my - ey, my + ey, ty0, th)
+            y0, y1, bx0, bx1 = _tile_box(boxes, g, tx0, ty0, tw, th)
+            # This intersection's block of saved falloffs: cell (ly, lx) of its box, row-major.
+            cell0 = falloff_offsets[k] - y0 * (bx1 - bx0) - bx0
             for ly in range(y0, y1):
                 dy = pix_y[ty0 + ly] - my
-                x0, x1 = (0, tw) if ex == np.inf else _row_span(a, b, c, two_level, mx, dy, tx0, tw)
+                x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1)
                 for lx in range(x0, x1):
                     p = ly * tw + lx
                     if state[p] == _BOTH_DONE:
@@ -235,6 +289,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                     if power > 0 or power < power_min:
                         continue
                     falloff = math.exp(power)
+                    if save_falloffs:
+                        falloffs[cell0 + ly * (bx1 - bx0) + lx] = falloff
                     if not state[p] & _MAIN_DONE:
                         al = min(alpha_max, o * falloff)
                         if al >= alpha_min:
@@ -287,8 +343,9 @@ _G_COLORS = 7
 
 @njit(parallel=True, **_JIT)
 def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids,
-                     tile_ranges, tiles_x, pix_x, pix_y, background, consts, footprints, t_end, x_t_end, n_stop,
-                     x_n_stop, grad_image, grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
+                     tile_ranges, tiles_x, pix_x, pix_y, background, consts, footprints, boxes,
+                     falloff_offsets, falloffs, t_end, x_t_end, n_stop, x_n_stop, grad_image, grad_alpha,
+                     grad_x_image, grad_x_alpha, geometry, grad_isect):
     """Back-to-front gradients of every tile into ``grad_isect`` (I, 7 + C + E) float64.
 
     Each tile zeroes its own rows first, so the buffer may hold anything on entry (it is reused).
@@ -359,17 +416,17 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             xo = x_opacities[g] if has_extra else o
-            two_level, ex, ey = footprints[g, 0], footprints[g, 1], footprints[g, 2]
-            if ex < 0.0:
+            if footprints[g, 0] < 0.0:
                 continue
             a64, b64, c64 = np.float64(a), np.float64(b), np.float64(c)
             g_mx = g_my = g_a = g_b = g_c = g_o = g_xo = 0.0
             g_col[:] = 0.0
-            y0, y1 = _span(my - ey, my + ey, ty0, th)
+            y0, y1, bx0, bx1 = _tile_box(boxes, g, tx0, ty0, tw, th)
+            cell0 = falloff_offsets[k] - y0 * (bx1 - bx0) - bx0
             for ly in range(y0, y1):
                 i = ty0 + ly
                 dy = pix_y[i] - my
-                x0, x1 = (0, tw) if ex == np.inf else _row_span(a, b, c, two_level, mx, dy, tx0, tw)
+                x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1)
                 for lx in range(x0, x1):
                     p = ly * tw + lx
                     main = local < stop[p]
@@ -377,12 +434,13 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                     if not (main or extra):
                         continue
                     j = tx0 + lx
-                    # Recompute exactly as the forward did, so the same Gaussians are included.
+                    # Recompute exactly as the forward did, so the same Gaussians are included; the
+                    # falloff the forward saved here (every pixel visited here was visited there).
                     dx = pix_x[j] - mx
                     power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
                     if power > 0 or power < power_min:
                         continue
-                    falloff = math.exp(power)
+                    falloff = falloffs[cell0 + ly * (bx1 - bx0) + lx]
                     g_falloff = 0.0
                     if main:
                         raw = o * falloff
@@ -480,7 +538,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, background, x_values, x_opacities, gids, tile_ranges,
-                tiles_x, width, height, has_main, has_extra):
+                tiles_x, width, height, has_main, has_extra, grad_enabled):
         dtype = means2d.dtype
         npd = torch.empty(0, dtype=dtype).numpy().dtype
         arrays = (
@@ -490,9 +548,17 @@ class _Composite(torch.autograd.Function):
         common = (has_main, has_extra, _np(gids, torch.int64), _np(tile_ranges, torch.int64), tiles_x,
                   np.arange(width, dtype=npd) + npd.type(0.5), np.arange(height, dtype=npd) + npd.type(0.5),
                   _np(background, torch.float64), _constants(npd))
-        footprints = np.empty((means2d.shape[0], 3))
-        _footprints_kernel(arrays[1], arrays[2], arrays[4], has_extra, np.finfo(npd).eps, footprints)
-        common = (*common, footprints)
+        footprints = np.empty((means2d.shape[0], 5))
+        boxes = np.empty((means2d.shape[0], 4), np.int64)
+        _footprints_kernel(arrays[0], arrays[1], arrays[2], arrays[4], has_extra, np.finfo(npd).eps, footprints, boxes)
+        gids = common[2]
+        falloff_offsets = np.zeros(gids.shape[0] + 1, np.int64)
+        save_falloffs = grad_enabled and any(ctx.needs_input_grad)  # (needs_input_grad ignores no_grad)
+        if save_falloffs:
+            _falloff_offsets_kernel(gids, common[3], tiles_x, width, height, footprints, boxes, falloff_offsets)
+            np.cumsum(falloff_offsets, out=falloff_offsets)
+        falloffs = np.empty(falloff_offsets[-1], npd)
+        common = (*common, footprints, boxes, falloff_offsets)
         n_ch, n_x = colors.shape[1], x_values.shape[1]
         image = np.empty((height, width, n_ch), npd)
         alpha = np.empty((height, width), npd)
@@ -503,9 +569,9 @@ class _Composite(torch.autograd.Function):
         n_stop = np.empty((height, width), np.int32)
         x_n_stop = np.zeros((height, width), np.int32)
         with numba.parallel_chunksize(1):
-            _forward_kernel(*arrays, *common, image, alpha, x_image, x_alpha,
+            _forward_kernel(*arrays, *common, save_falloffs, falloffs, image, alpha, x_image, x_alpha,
                             t_end, x_t_end, n_stop, x_n_stop)
-        ctx.arrays, ctx.common, ctx.state = arrays, common, (t_end, x_t_end, n_stop, x_n_stop)
+        ctx.arrays, ctx.common, ctx.state = arrays, common, (falloffs, t_end, x_t_end, n_stop, x_n_stop)
         ctx.dtype = dtype
         return tuple(torch.from_numpy(a) for a in (image, alpha, x_image, x_alpha))
 
@@ -513,7 +579,7 @@ class _Composite(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_image, grad_alpha, grad_x_image, grad_x_alpha):
         arrays, common, state = ctx.arrays, ctx.common, ctx.state
-        t_end = state[0]
+        t_end = state[1]
         height, width = t_end.shape
         n_ch, n_x = arrays[3].shape[1], arrays[5].shape[1]
         upstream = []
@@ -532,7 +598,7 @@ class _Composite(torch.autograd.Function):
         grad_background = torch.from_numpy((upstream[0] * t_end[..., None]).sum((0, 1))).to(ctx.dtype)
         return (grad[:, _G_MX:_G_MY + 1], grad[:, _G_A:_G_C + 1], grad[:, _G_O],
                 grad[:, _G_COLORS:_G_COLORS + n_ch], grad_background,
-                grad[:, _G_COLORS + n_ch:], grad[:, _G_XO], None, None, None, None, None, None, None)
+                grad[:, _G_COLORS + n_ch:], grad[:, _G_XO], None, None, None, None, None, None, None, None)
 
 
 def composite(
@@ -590,7 +656,7 @@ def composite(
         extra_opacities = means2d.new_zeros(n)
     image, alpha, x_image, x_alpha = _Composite.apply(
         means2d, conics, opacities, colors, background, extra_values, extra_opacities,
-        bins.gaussian_ids, bins.tile_ranges, bins.tiles_x, width, height, main, has_extra,
+        bins.gaussian_ids, bins.tile_ranges, bins.tiles_x, width, height, main, has_extra, torch.is_grad_enabled(),
     )
     if not main:
         image, alpha = None, None
@@ -627,6 +693,52 @@ def _bin_kernel(order, x0, y0, x1, y1, tiles_x, n_tiles):
     return ids, counts
 
 
+@njit(**_JIT)
+def _radix_order(depths):
+    """Stable ascending order of float32 ``depths`` (int64): an LSD radix sort of their bits, 8 per pass.
+
+    The bits are mapped to unsigned keys that order like the floats (negative ones flipped), with
+    ``-0.0`` read as ``+0.0`` and every NaN as the largest key, so ties, signed zeros and NaNs land
+    where a stable comparison sort puts them. A pass whose digit is the same for every key is
+    skipped (depths in one octave share their top bits). O(N), against the O(N log N) of
+    ``np.argsort(kind="stable")``, which spends several ms per step on 40k depths.
+    """
+    n = depths.shape[0]
+    keys = np.empty(n, np.uint32)
+    bits = (depths + np.float32(0.0)).view(np.uint32)  # + 0.0 turns -0.0 into +0.0
+    for i in range(n):
+        if depths[i] != depths[i]:
+            keys[i] = np.uint32(0xFFFFFFFF)
+        elif bits[i] >> np.uint32(31):
+            keys[i] = ~bits[i]
+        else:
+            keys[i] = bits[i] | np.uint32(0x80000000)
+    order = np.arange(n)
+    scratch = np.empty(n, np.int64)
+    for shift in range(0, 32, 8):
+        counts = np.zeros(257, np.int64)
+        for i in range(n):
+            counts[((keys[i] >> np.uint32(shift)) & np.uint32(0xFF)) + 1] += 1
+        if counts.max() == n:
+            continue
+        for d in range(256):
+            counts[d + 1] += counts[d]
+        for r in range(n):
+            i = order[r]
+            d = (keys[i] >> np.uint32(shift)) & np.uint32(0xFF)
+            scratch[counts[d]] = i
+            counts[d] += 1
+        order, scratch = scratch, order
+    return order
+
+
+def depth_order(depths: np.ndarray) -> np.ndarray:
+    """Stable ascending order of ``depths`` (N,) float32 or float64: ``torch.sort(stable=True)``'s indices."""
+    if depths.dtype == np.float32:
+        return _radix_order(depths)
+    return np.argsort(depths, kind="stable")
+
+
 def bin_gaussians(projected: Projected, width: int, height: int) -> TileBins:
     """:func:`splatkit.raster.projection.bin_gaussians` (the reference) with a numba counting sort.
 
@@ -637,8 +749,7 @@ def bin_gaussians(projected: Projected, width: int, height: int) -> TileBins:
     with torch.no_grad():
         x0, y0, x1, y1 = tile_rects(projected.means2d, projected.radii, width, height)
         # Empty rectangles (x1 == x0, or y1 <= y0) contribute nothing in the kernel's loops.
-        # numpy's stable argsort gives torch.sort(stable=True)'s order (tested) several times faster.
-        order = np.argsort(projected.depths.detach().numpy(), kind="stable")
+        order = depth_order(projected.depths.detach().numpy())
     ids, ranges = _bin_kernel(order, x0.numpy(), y0.numpy(), x1.numpy(), y1.numpy(), tiles_x,
                               tiles_x * tiles_y)
     return TileBins(torch.from_numpy(ids), torch.from_numpy(ranges), tiles_x, tiles_y)

@@ -369,7 +369,10 @@ class _SH(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_out):
         degree, m, c, d, r = ctx.saved
-        g_means, g_dc, g_rest = np.empty(m.shape, m.dtype), np.empty(d.shape, d.dtype), np.zeros(r.shape, r.dtype)
+        # The kernel writes the coefficients up to the degree; only those above it need zeros.
+        full = (degree + 1) ** 2 - 1 == r.shape[1]
+        g_rest = np.empty(r.shape, r.dtype) if full else np.zeros(r.shape, r.dtype)
+        g_means, g_dc = np.empty(m.shape, m.dtype), np.empty(d.shape, d.dtype)
         _sh_bwd(degree, m, c, d, r, _np(g_out), g_means, g_dc, g_rest)
         return None, torch.from_numpy(g_means), None, torch.from_numpy(g_dc), torch.from_numpy(g_rest)
 

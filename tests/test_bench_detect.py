@@ -26,6 +26,7 @@ def bench(tiny_suite, tmp_path_factory):
 
 def test_json_has_the_measurements_and_provenance(bench):
     out, _, data = bench
+    assert data["complete"] is True
     assert data["settings"]["iterations"] == {"reference": 30, "change": 20, "augment": 10}
     assert {"git_commit", "git_dirty", "versions", "machine", "config"} <= data["provenance"].keys()
     assert data["provenance"]["config"]["ref_iterations"] == 30
@@ -60,6 +61,31 @@ def test_table_and_markdown(bench):
     assert "| Tiny/Instance_1 |" in md and "peak_rss_mib" in md and "479 s" in md
     lines = markdown_table(table).splitlines()
     assert len(lines) == 3 and "wall_s" in lines[0] and f"{row['wall_s']:.1f}" in lines[2]  # header, rule, row
+
+
+def test_a_stopped_benchmark_keeps_the_runs_that_finished(bench, tiny_suite, tmp_path, monkeypatch):
+    """The JSON and the table are rewritten after every run: a stop during the second keeps the first."""
+    import splatkit.bench.detect as detect_module
+
+    _, _, data = bench
+    finished = {k: v for k, v in data["results"][0].items() if k != "code"}
+    calls = []
+
+    def measure(instance_dir, run_dir, config):
+        calls.append(instance_dir)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return finished
+
+    monkeypatch.setattr(detect_module, "measure_instance", measure)
+    instance = tiny_suite / "Tiny" / "Instance_1"
+    with pytest.raises(KeyboardInterrupt):
+        bench_detect([instance, instance], tmp_path / "runs", DetectConfig(ref_iterations=1),
+                     json_path=tmp_path / "detect.json")
+    saved = json.loads((tmp_path / "detect.json").read_text())
+    assert saved["complete"] is False and len(saved["results"]) == 1
+    assert saved["results"][0]["wall_s"] == finished["wall_s"]
+    assert "**Partial:**" in (tmp_path / "detect.md").read_text()
 
 
 def test_missing_instance_is_named(tmp_path):

@@ -15,8 +15,10 @@ in its own child process (``multiprocessing`` spawn), so that every run pays its
 * the resolved device and rasterizer backend, and the load average before / after.
 
 The JSON carries :func:`splatkit.provenance.provenance` of the configuration; a markdown table is
-written next to it. ``--baseline REV`` measures every instance with the code of git revision REV
-too, back to back with the current code, and tabulates the speed-ups (:func:`speed_ratios`).
+written next to it. Both are rewritten after every run (``"complete": false`` until the last one),
+so a comparison stopped part way keeps the runs that finished. ``--baseline REV`` measures every
+instance with the code of git revision REV too, back to back with the current code, and tabulates
+the speed-ups (:func:`speed_ratios`).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import resource
 import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -79,15 +81,21 @@ def bench_detect(instances: Sequence[str | os.PathLike], out: str | os.PathLike,
         raise MissingInputError(f"bench detect: instance folder(s) not found: {', '.join(missing)} "
                                 "(generate the synthetic suite with `splatkit synth --out datasets/synth-paslcd`)")
     out = Path(out)
-    compared: dict[str, Any] | None = None
+    n_runs = len(dirs) * (1 if baseline is None else 2)
+
+    def record(rows: list[dict], compared: dict[str, Any] | None) -> None:
+        if json_path is not None:
+            table = pd.DataFrame([flat_row(r) for r in rows])
+            _write(Path(json_path), rows, table, config, compared, complete=len(rows) == n_runs)
+
     if baseline is None:
-        rows = [{**measure_instance(d, out / _run_name(d), config), "code": CURRENT} for d in dirs]
+        rows: list[dict] = []
+        for d in dirs:
+            rows.append({**measure_instance(d, out / _run_name(d), config), "code": CURRENT})
+            record(rows, None)
     else:
-        rows, compared = _with_baseline(dirs, out, config, baseline)
-    table = pd.DataFrame([flat_row(r) for r in rows])
-    if json_path is not None:
-        _write(Path(json_path), rows, table, config, compared)
-    return table
+        rows = _with_baseline(dirs, out, config, baseline, record)
+    return pd.DataFrame([flat_row(r) for r in rows])
 
 
 #: The ``code`` of the rows measured with the code running this benchmark.
@@ -96,8 +104,9 @@ CURRENT = "current"
 WARM_UP_ITERATIONS = 3
 
 
-def _with_baseline(dirs: list[Path], out: Path, config: DetectConfig, rev: str) -> tuple[list[dict], dict]:
-    """Rows of the current code and of revision ``rev`` per instance, and what was compared."""
+def _with_baseline(dirs: list[Path], out: Path, config: DetectConfig, rev: str,
+                   record: Callable[[list[dict], dict[str, Any]], None]) -> list[dict]:
+    """Rows of the current code and of revision ``rev`` per instance; ``record(rows, compared)`` after each run."""
     from dataclasses import replace
 
     from splatkit.bench.baseline import checkout, config_toml, run_cli
@@ -121,6 +130,8 @@ def _with_baseline(dirs: list[Path], out: Path, config: DetectConfig, rev: str) 
                          replace(config, ref_iterations=n, change_iterations=n, aug_iterations=n))
         baseline_run(dirs[0], out / "warm_up" / _run_name(dirs[0]),
                      [f"--ref-iters={n}", f"--change-iters={n}", f"--aug-iters={n}"])
+        shutil.rmtree(out / "warm_up", ignore_errors=True)
+        compared = {"rev": rev, "commit": commit, "code": code, "fields_not_in_baseline": missing}
         rows: list[dict] = []
         for i, d in enumerate(dirs):
             for which in (CURRENT, code) if i % 2 == 0 else (code, CURRENT):
@@ -128,8 +139,8 @@ def _with_baseline(dirs: list[Path], out: Path, config: DetectConfig, rev: str) 
                     rows.append({**measure_instance(d, out / _run_name(d), config), "code": CURRENT})
                 else:
                     rows.append(baseline_run(d, out / "baseline" / _run_name(d), []))
-        shutil.rmtree(out / "warm_up", ignore_errors=True)
-    return rows, {"rev": rev, "commit": commit, "code": code, "fields_not_in_baseline": missing}
+                record(rows, compared)
+    return rows
 
 
 def measure_instance(instance_dir: Path, run_dir: Path, config: DetectConfig) -> dict[str, Any]:
@@ -241,7 +252,7 @@ def speed_ratios(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConfig,
-           compared: dict[str, Any] | None = None) -> None:
+           compared: dict[str, Any] | None = None, *, complete: bool = True) -> None:
     from splatkit.io import write_json_atomic, write_text_atomic
     from splatkit.provenance import provenance
 
@@ -252,8 +263,8 @@ def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConf
                                 "authors_seconds_per_instance": AUTHORS_SECONDS}
     if compared is not None:
         settings["baseline"] = compared
-    write_json_atomic(path, {"benchmark": "detect", "settings": settings, "results": rows, "provenance": prov,
-                             "git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"]})
+    write_json_atomic(path, {"benchmark": "detect", "complete": complete, "settings": settings, "results": rows,
+                             "provenance": prov, "git_commit": prov["git_commit"], "git_dirty": prov["git_dirty"]})
     load = ", ".join(f"{r['instance']} ({r.get('code', CURRENT)}): {_fmt(r['load_1min'][0])} / "
                      f"{_fmt(r['load_1min'][1])}" for r in rows)
     commit = prov.get("git_commit") or "unknown"
@@ -264,6 +275,7 @@ def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConf
         f"device {config.device}, backend {config.backend}, "
         f"downscale {config.downscale}. Commit {commit[:12]}{' (dirty)' if prov.get('git_dirty') else ''}; "
         f"device {rows[0]['device_name'] if rows else '-'}.", "",
+        *([] if complete else ["**Partial:** the benchmark stopped or is still running; the runs that finished.", ""]),
         markdown_table(table), "",
         f"wall_s: the whole `detect` call; stage seconds per stage; ms/step = stage seconds / iterations; "
         f"peak RSS of the run's process. The authors' MV-3DCD takes {AUTHORS_SECONDS} s per PASLCD instance "

@@ -12,7 +12,10 @@ code before the step was optimised ("before": kornia's SSIM, the torch tile binn
   (autograd through projection and SH), ``adam``, ``densify_stats``. Medians over the steps.
 
 The "before" emulation swaps those pieces back in by patching module attributes for the duration
-of the measurement (see :func:`_baseline`); everything else is the same code.
+of the measurement (see :func:`_baseline`); everything else is the same code. ``baseline`` measures
+the code of a git revision instead (its ``bench train`` in a temporary worktree, in a child
+process), alternating with the current code for ``rounds`` rounds; the table then gives the median
+of each code's rounds and the speed-up per count.
 
 The model: the instance's SfM points, jittered copies up to the requested count, kNN scales
 (:meth:`~splatkit.gaussians.Gaussians.from_points`) and opacities spread over (0, 1) like a
@@ -202,7 +205,7 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
 def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence[int] = DEFAULT_COUNTS, *,
                 steps: int = 20, repeats: int = 3, modes: Sequence[str] = MODES, model: str | os.PathLike | None = None,
                 change: bool = False, out: str | os.PathLike | None = None, command: str | None = None,
-                progress: bool = False) -> dict[str, Any]:
+                progress: bool = False, baseline: str | None = None, rounds: int = 2) -> dict[str, Any]:
     """Time ``fit`` and its stages per step for each Gaussian count and code mode.
 
     Parameters
@@ -227,17 +230,27 @@ def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence
         The command line recorded in ``meta`` and the Markdown.
     progress : bool
         Print one line per row.
+    baseline : str, optional
+        A git revision to measure beside the current code (``modes`` is then ``("after",)`` for both):
+        rows get ``mode`` ``"current"`` or ``"baseline <commit>"`` and ``round``, and ``speed_ups``
+        the median ratios per count.
+    rounds : int
+        With ``baseline``: rounds of the two codes in alternating order (>= 1).
 
     Returns
     -------
     dict
-        ``meta``, ``results`` (one dict per count and mode), ``provenance``, ``git_commit``, ``git_dirty``.
+        ``meta``, ``results`` (one dict per count, mode and round), ``provenance``, ``git_commit``,
+        ``git_dirty``; with ``baseline`` also ``baseline`` (revision, commit) and ``speed_ups``.
     """
     from splatkit.change import DetectConfig, reference_extent, train_views
     from splatkit.datasets.paslcd import load_instance
     from splatkit.gaussians import Gaussians
     from splatkit.provenance import provenance
 
+    if baseline is not None:
+        return _against_baseline(instance, counts, steps=steps, repeats=repeats, model=model, change=change, out=out,
+                                 command=command, progress=progress, rev=baseline, rounds=rounds)
     loaded = load_instance(instance)
     views = train_views(loaded.reference)
     stage = "change" if change else "reference"
@@ -280,17 +293,74 @@ def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence
     return doc
 
 
-def markdown(meta, results) -> str:
+def _against_baseline(instance, counts, *, steps, repeats, model, change, out, command, progress, rev: str,
+                      rounds: int) -> dict[str, Any]:
+    """:func:`bench_train` of the current code and of revision ``rev``, ``rounds`` times in alternating order."""
+    import tempfile
+
+    from splatkit.bench.baseline import checkout, run_cli
+    from splatkit.errors import ConfigError
+
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise ConfigError(f"bench train: rounds must be an integer >= 1; got {rounds!r}")
+    argv = ["bench", "train", "--instance", str(Path(instance).resolve()), "--counts", *map(str, counts),
+            "--steps", str(steps), "--repeats", str(repeats), "--modes", "after",
+            *(["--model", str(Path(model).resolve())] if model else []), *(["--change"] if change else [])]
+    results: list[dict] = []
+    doc: dict[str, Any] = {}
+    with checkout(rev) as (tree, commit), tempfile.TemporaryDirectory() as tmp:
+        code = f"baseline {commit[:12]}"
+        for r in range(rounds):
+            for which in ("current", code) if r % 2 == 0 else (code, "current"):
+                if which == "current":
+                    doc = bench_train(instance, counts, steps=steps, repeats=repeats, modes=("after",), model=model,
+                                      change=change)
+                    rows = doc["results"]
+                else:
+                    stem = Path(tmp) / f"round{r}"
+                    run_cli(tree, [*argv, "--out", str(stem)])
+                    rows = json.loads(stem.with_suffix(".json").read_text(encoding="utf-8"))["results"]
+                for row in rows:
+                    results.append({**row, "mode": which, "round": r})
+                    if progress:
+                        print(f"round {r} N={row['n']:>6} {which}: fit {row['fit_ms_per_step']:7.1f} ms/step",
+                              flush=True)
+    speed_ups = []
+    for n in dict.fromkeys(row["n"] for row in results):
+        ms = {which: statistics.median(row["fit_ms_per_step"] for row in results
+                                       if row["n"] == n and row["mode"] == which) for which in ("current", code)}
+        speed_ups.append({"n": n, "current_ms": ms["current"], "baseline_ms": ms[code],
+                          "speed_up": ms[code] / ms["current"]})
+    meta = {**doc["meta"], "command": command, "baseline": {"rev": rev, "commit": commit}, "rounds": rounds}
+    out_doc = {**doc, "meta": meta, "results": results, "speed_ups": speed_ups}
+    if out is not None:
+        stem = Path(out)
+        stem.parent.mkdir(parents=True, exist_ok=True)
+        stem.with_suffix(".json").write_text(json.dumps(out_doc, indent=2, default=str))
+        stem.with_suffix(".md").write_text(markdown(meta, results, speed_ups))
+    return out_doc
+
+
+def markdown(meta, results, speed_ups=None) -> str:
     stage_names = list(results[0]["stages_ms"]) if results else []
+    rounds = "round" in (results[0] if results else {})
     lines = [f"# Training step ({meta['stage']} stage, {meta['size'][0]}x{meta['size'][1]})", "",
              *([f"Command: `{meta['command']}`", ""] if meta.get("command") else []),
-             "| N | code | fit ms/step | " + " | ".join(stage_names) + " |",
-             "|---|---|---|" + "---|" * len(stage_names)]
+             "| N | code | " + ("round | " if rounds else "") + "fit ms/step | " + " | ".join(stage_names) + " |",
+             "|---|---|" + ("---|" if rounds else "") + "---|" + "---|" * len(stage_names)]
     for r in results:
-        lines.append(f"| {r['n']} | {r['mode']} | {r['fit_ms_per_step']:.1f} | "
-                     + " | ".join(f"{r['stages_ms'][k]:.1f}" for k in stage_names) + " |")
+        lines.append(f"| {r['n']} | {r['mode']} | " + (f"{r['round']} | " if rounds else "")
+                     + f"{r['fit_ms_per_step']:.1f} | " + " | ".join(f"{r['stages_ms'][k]:.1f}" for k in stage_names)
+                     + " |")
     lines.append("")
     lines.append("Load average (1 min) at start / end of each row: "
                  + ", ".join(f"{r['n']}/{r['mode']}: {r['loadavg_1min'][0]:.1f}/{r['loadavg_1min'][1]:.1f}"
                              for r in results))
+    if speed_ups:
+        base = meta["baseline"]
+        lines += ["", f"## Against the baseline {base['commit'][:12]} (`--baseline {base['rev']}`)", "",
+                  f"{meta['rounds']} round(s), the two codes in alternating order; medians of the rounds' fit ms/step.",
+                  "", "| N | current ms/step | baseline ms/step | speed-up |", "|---|---:|---:|---:|"]
+        lines += [f"| {s['n']} | {s['current_ms']:.1f} | {s['baseline_ms']:.1f} | {s['speed_up']:.2f}x |"
+                  for s in speed_ups]
     return "\n".join(lines) + "\n"

@@ -18,20 +18,26 @@ def add_arguments(parser) -> None:
     parser.add_argument("--model", default=None, help="a trained PLY instead of the synthetic model")
     parser.add_argument("--change", action="store_true", help="train with the change stream (stage 3)")
     parser.add_argument("--out", default="benchmarks/results/train_step", help="output stem (.json, .md)")
+    parser.add_argument("--baseline", metavar="REV", default=None,
+                        help="measure the code of git revision REV (a temporary worktree) beside the current code, "
+                             "alternating, and tabulate the speed-ups (--modes is then 'after' for both)")
+    parser.add_argument("--rounds", type=int, default=2, help="with --baseline: rounds of the two codes (default 2)")
 
 
 def command_line(args) -> str:
     """The ``splatkit bench train`` command recorded with the results (counts, steps, repeats, change, model)."""
     return "splatkit bench train " + " ".join(
         [f"--counts {' '.join(map(str, args.counts))}", f"--steps {args.steps}", f"--repeats {args.repeats}"]
-        + (["--change"] if args.change else []) + ([f"--model {args.model}"] if args.model else []))
+        + (["--change"] if args.change else []) + ([f"--model {args.model}"] if args.model else [])
+        + ([f"--baseline {args.baseline}", f"--rounds {args.rounds}"] if args.baseline else []))
 
 
 def run(args) -> int:
     from splatkit.bench.train import bench_train
 
     bench_train(args.instance, args.counts, steps=args.steps, repeats=args.repeats, modes=args.modes,
-                model=args.model, change=args.change, out=args.out, command=command_line(args), progress=True)
+                model=args.model, change=args.change, out=args.out, command=command_line(args), progress=True,
+                baseline=args.baseline, rounds=args.rounds)
     out = Path(args.out)
     print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
     return 0

@@ -13,9 +13,9 @@ code before the step was optimised ("before": kornia's SSIM, the torch tile binn
 
 The "before" emulation swaps those pieces back in by patching module attributes for the duration
 of the measurement (see :func:`_baseline`); everything else is the same code. ``baseline`` measures
-the code of a git revision instead (its ``bench train`` in a temporary worktree, in a child
-process), alternating with the current code for ``rounds`` rounds; the table then gives the median
-of each code's rounds and the speed-up per count.
+the code of a git revision beside the current code: each code's ``bench train`` runs in a fresh
+child process (the revision's from a temporary worktree), alternating for ``rounds`` rounds; the
+table then gives the median of each code's rounds and the speed-up per count.
 
 The model: the instance's SfM points, jittered copies up to the requested count, kNN scales
 (:meth:`~splatkit.gaussians.Gaussians.from_points`) and opacities spread over (0, 1) like a
@@ -298,7 +298,7 @@ def _against_baseline(instance, counts, *, steps, repeats, model, change, out, c
     """:func:`bench_train` of the current code and of revision ``rev``, ``rounds`` times in alternating order."""
     import tempfile
 
-    from splatkit.bench.baseline import checkout, run_cli
+    from splatkit.bench.baseline import REPO, checkout, run_cli
     from splatkit.errors import ConfigError
 
     if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
@@ -312,15 +312,12 @@ def _against_baseline(instance, counts, *, steps, repeats, model, change, out, c
         code = f"baseline {commit[:12]}"
         for r in range(rounds):
             for which in ("current", code) if r % 2 == 0 else (code, "current"):
-                if which == "current":
-                    doc = bench_train(instance, counts, steps=steps, repeats=repeats, modes=("after",), model=model,
-                                      change=change)
-                    rows = doc["results"]
-                else:
-                    stem = Path(tmp) / f"round{r}"
-                    run_cli(tree, [*argv, "--out", str(stem)])
-                    rows = json.loads(stem.with_suffix(".json").read_text(encoding="utf-8"))["results"]
-                for row in rows:
+                # Both codes in fresh processes alike: the same start-up, threads and memory state.
+                stem = Path(tmp) / f"round{r}_{'current' if which == 'current' else 'baseline'}"
+                run_cli(REPO if which == "current" else tree, [*argv, "--out", str(stem)])
+                measured = json.loads(stem.with_suffix(".json").read_text(encoding="utf-8"))
+                doc = measured if which == "current" else doc
+                for row in measured["results"]:
                     results.append({**row, "mode": which, "round": r})
                     if progress:
                         print(f"round {r} N={row['n']:>6} {which}: fit {row['fit_ms_per_step']:7.1f} ms/step",

@@ -11,11 +11,15 @@ five moments ``x, y, x², y², xy`` of all channels are stacked and blurred by o
 on each side; autograd's backward is two more products (with ``A_nᵀ``, which the reflection
 makes differ from ``A_n``). On a 2-core CPU this is ~2x faster forward+backward than kornia's
 depthwise convolutions at 240x135 (dense products waste the band's zeros, but BLAS runs them at
-full speed, while depthwise convolutions and their backward do not vectorise well).
+full speed, while depthwise convolutions and their backward do not vectorise well). That torch
+form is the reference; on CPU tensors :func:`ssim` runs :mod:`splatkit.ssim_numba` instead, which
+reads only the band and computes the gradient in the same pass (2.4x faster forward+backward at
+240x135 RGB; equal to the reference to float64 rounding, tested).
 """
 
 from __future__ import annotations
 
+import importlib.util
 from functools import lru_cache
 
 import torch
@@ -76,11 +80,46 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return num / (den + EPS)
 
 
-def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Mean SSIM (scalar) of two (C, H, W) or (B, C, H, W) images in [0, 1]."""
+def ssim(x: torch.Tensor, y: torch.Tensor, implementation: str = "auto") -> torch.Tensor:
+    """Mean SSIM (scalar) of two (C, H, W) or (B, C, H, W) images in [0, 1].
+
+    Parameters
+    ----------
+    x, y : tensors of one shape
+    implementation : {"auto", "torch", "numba"}
+        ``"torch"``: :func:`ssim_map`'s matrix products (any device, gradients to both images);
+        ``"numba"``: :func:`splatkit.ssim_numba.fused_ssim` (CPU float tensors, gradient to ``x`` only);
+        ``"auto"``: numba where it applies and is installed, torch otherwise.
+    """
     if x.ndim == 3:
         x, y = x[None], y[None]
+    if implementation not in ("auto", "torch", "numba"):
+        raise ValueError(f"ssim: implementation must be 'auto', 'torch' or 'numba'; got {implementation!r}")
+    if implementation != "torch" and _numba_applies(x, y, implementation == "numba"):
+        from splatkit.ssim_numba import fused_ssim
+
+        if min(x.shape[-2:]) <= WINDOW // 2:
+            raise ValueError(f"ssim: images must be larger than {WINDOW // 2} pixels on each side for reflect padding")
+        return fused_ssim(x, y)
     return ssim_map(x, y).mean()
+
+
+def _numba_applies(x: torch.Tensor, y: torch.Tensor, required: bool) -> bool:
+    """Whether the numba SSIM can take ``x, y``; with ``required``, raise where it cannot."""
+    reasons = []
+    if x.device.type != "cpu" or y.device.type != "cpu":
+        reasons.append("CPU tensors")
+    if x.dtype not in (torch.float32, torch.float64) or y.dtype != x.dtype:
+        reasons.append("float32 or float64 tensors of one dtype")
+    if y.requires_grad:
+        reasons.append("no gradient to the second image")
+    if x.shape != y.shape:
+        reasons.append("images of one shape")
+    if not reasons and importlib.util.find_spec("numba") is None:
+        reasons.append("numba installed")
+    if reasons and required:
+        raise ValueError(f"ssim: the numba implementation needs {', '.join(reasons)}; use implementation='torch'")
+    return not reasons
 
 
 def photometric_loss(pred: torch.Tensor, target: torch.Tensor, lambda_dssim: float = 0.2) -> torch.Tensor:

@@ -51,3 +51,52 @@ def test_identical_images_and_loss():
     assert float(photometric_loss(x, x)) < 1e-5
     with pytest.raises(ValueError):
         ssim(torch.rand(3, 4, 30), torch.rand(3, 4, 30))
+
+
+@pytest.mark.parametrize("shape", [(3, 135, 240), (2, 3, 29, 45), (1, 6, 7)])
+def test_numba_ssim_equals_the_reference_value_and_gradient(shape):
+    x, y = _pair(shape, seed=3, dtype=torch.float64)
+    xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ref = ssim(xa, y, implementation="torch")
+    fused = ssim(xb, y, implementation="numba")
+    ref.backward()
+    fused.backward()
+    assert fused.dtype == torch.float64 and fused.shape == ()
+    torch.testing.assert_close(fused, ref, rtol=0, atol=1e-13)
+    torch.testing.assert_close(xb.grad, xa.grad, rtol=1e-9, atol=1e-15)
+
+
+def test_numba_ssim_in_float32_and_the_auto_choice():
+    x, y = _pair((3, 40, 50), seed=4)
+    xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ref = ssim(xa, y, implementation="torch")
+    auto = ssim(xb, y)  # CPU float tensors, target without gradient: numba
+    assert auto.grad_fn is not None and "FusedSSIM" in type(auto.grad_fn).__name__
+    ref.backward()
+    auto.backward()
+    assert xb.grad.dtype == torch.float32
+    torch.testing.assert_close(auto, ref, rtol=0, atol=1e-6)
+    torch.testing.assert_close(xb.grad, xa.grad, rtol=1e-4, atol=1e-9)
+    with torch.no_grad():
+        torch.testing.assert_close(ssim(x, y), ref.detach(), rtol=0, atol=1e-6)
+
+
+def test_numba_ssim_gradcheck():
+    x, y = _pair((2, 9, 11), seed=5, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda a: ssim(a, y, implementation="numba"), (x.requires_grad_(),))
+
+
+def test_numba_ssim_refuses_what_it_cannot_take():
+    x, y = _pair((3, 20, 24))
+    with pytest.raises(ValueError, match="implementation='torch'"):
+        ssim(x, y.clone().requires_grad_(), implementation="numba")
+    with pytest.raises(ValueError, match="one dtype"):
+        ssim(x, y.double(), implementation="numba")
+    with pytest.raises(ValueError, match="implementation must be"):
+        ssim(x, y, implementation="fast")
+    with pytest.raises(ValueError, match="larger than 5 pixels"):
+        ssim(torch.rand(3, 5, 30), torch.rand(3, 5, 30), implementation="numba")
+    # a target with a gradient falls back to the torch form under "auto" and gets its gradient
+    yg = y.clone().requires_grad_()
+    ssim(x, yg).backward()
+    assert yg.grad is not None

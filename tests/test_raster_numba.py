@@ -395,3 +395,22 @@ def test_change_only_backward_skips_geometry_with_equal_gradients():
         assert float(full[name].abs().max()) > 0, name
         assert torch.equal(alone[name], full[name]), name
     assert all(alone[name] is None for name in ("means", "log_scales", "quats", "opacity_logits"))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_walking_boxes_whole_or_by_row_spans_gives_identical_renders_and_gradients(monkeypatch, dtype):
+    """SPAN_MIN_WIDTH only prunes: every box walked whole, none, or the default, bit for bit the same."""
+    from splatkit.raster import numba_backend
+
+    g, cam = scene(n=400, width=70, height=45, seed=31, dtype=dtype)
+    with torch.no_grad():
+        g.log_scales[:100] += 1.5  # boxes wider than the threshold in every tile they touch
+    results = []
+    for width in (numba_backend.SPAN_MIN_WIDTH, 0, 10**6):
+        monkeypatch.setattr(numba_backend, "SPAN_MIN_WIDTH", width)
+        gg, out = render(g, cam, "numba")
+        random_loss(out).backward()
+        results.append([out.rgb, out.alpha, *out.extra.values()] + [getattr(gg, n).grad for n in PARAMS])
+    for other in results[1:]:
+        for a, b in zip(results[0], other):
+            assert torch.equal(a, b)

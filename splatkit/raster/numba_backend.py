@@ -167,14 +167,23 @@ def _falloff_offsets_kernel(gids, tile_ranges, tiles_x, width, height, footprint
             sizes[k + 1] = (y1 - y0) * (x1 - x0)
 
 
+#: Boxes at most this many columns wide (in the tile) are walked whole: the per-pixel tests reject
+#: the corners at less cost than a row span's square root and rounding (most Gaussians of a trained
+#: model cover a few pixels per row). The kept pixels, outputs and gradients are the same for any
+#: value (tested); it is read at each call and handed to both kernels.
+SPAN_MIN_WIDTH = 8
+
+
 @njit(**_JIT)
-def _row_span(footprints, g, mx, dy, tx0, x0, x1):
+def _row_span(footprints, g, mx, dy, tx0, x0, x1, span_min_width):
     """Tile-local columns of one pixel row (offset ``dy`` from the centre) inside the ellipse.
 
     The solutions ``dx`` of ``a dx² + 2 b dy dx + c dy² <= 2 level`` (float64, padded by 1e-3 px; a row
-    just past the ellipse's extreme gets that padding alone), within the box's columns ``[x0, x1)``.
+    just past the ellipse's extreme gets that padding alone), within the box's columns ``[x0, x1)``;
+    the whole of ``[x0, x1)`` for a box of at most ``span_min_width`` columns. The forward and the
+    backward walk the same cells (the backward reads the falloffs the forward saved there).
     """
-    if footprints[g, 0] == np.inf:
+    if footprints[g, 0] == np.inf or x1 - x0 <= span_min_width:
         return x0, x1
     dy = np.float64(dy)
     half_width = math.sqrt(max(footprints[g, 2] - footprints[g, 3] * dy * dy, 0.0)) + 1e-3
@@ -209,8 +218,8 @@ _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 
 @njit(parallel=True, **_JIT)
 def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids, tile_ranges,
-                    tiles_x, pix_x, pix_y, background, consts, footprints, boxes, falloff_offsets, save_falloffs,
-                    falloffs, image, alpha, x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop):
+                    tiles_x, pix_x, pix_y, background, consts, footprints, boxes, falloff_offsets, span_min_width,
+                    save_falloffs, falloffs, image, alpha, x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop):
     """Front-to-back compositing of every tile; writes the outputs in place.
 
     Parameters
@@ -227,6 +236,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     background (C,) float64, consts (6,) dtype
     footprints (N, 5) float64, boxes (N, 4) int64
         :func:`_footprints_kernel` of the Gaussians.
+    span_min_width : int
+        Boxes at most this wide are walked whole (:data:`SPAN_MIN_WIDTH`, :func:`_row_span`).
     falloff_offsets (I + 1,) int64, save_falloffs : bool, falloffs (falloff_offsets[-1],) dtype
         Where ``save_falloffs``, every ``exp(power)`` evaluated is stored in the block of its
         intersection (cells of its tile box, :func:`_falloff_offsets_kernel`), so the backward reads
@@ -278,7 +289,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
             cell0 = falloff_offsets[k] - y0 * (bx1 - bx0) - bx0
             for ly in range(y0, y1):
                 dy = pix_y[ty0 + ly] - my
-                x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1)
+                x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1, span_min_width)
                 for lx in range(x0, x1):
                     p = ly * tw + lx
                     if state[p] == _BOTH_DONE:
@@ -344,8 +355,8 @@ _G_COLORS = 7
 @njit(parallel=True, **_JIT)
 def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids,
                      tile_ranges, tiles_x, pix_x, pix_y, background, consts, footprints, boxes,
-                     falloff_offsets, falloffs, t_end, x_t_end, n_stop, x_n_stop, grad_image, grad_alpha,
-                     grad_x_image, grad_x_alpha, geometry, grad_isect):
+                     falloff_offsets, span_min_width, falloffs, t_end, x_t_end, n_stop, x_n_stop, grad_image,
+                     grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
     """Back-to-front gradients of every tile into ``grad_isect`` (I, 7 + C + E) float64.
 
     Each tile zeroes its own rows first, so the buffer may hold anything on entry (it is reused).
@@ -426,7 +437,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
             for ly in range(y0, y1):
                 i = ty0 + ly
                 dy = pix_y[i] - my
-                x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1)
+                x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1, span_min_width)
                 for lx in range(x0, x1):
                     p = ly * tw + lx
                     main = local < stop[p]
@@ -558,7 +569,7 @@ class _Composite(torch.autograd.Function):
             _falloff_offsets_kernel(gids, common[3], tiles_x, width, height, footprints, boxes, falloff_offsets)
             np.cumsum(falloff_offsets, out=falloff_offsets)
         falloffs = np.empty(falloff_offsets[-1], npd)
-        common = (*common, footprints, boxes, falloff_offsets)
+        common = (*common, footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH))
         n_ch, n_x = colors.shape[1], x_values.shape[1]
         image = np.empty((height, width, n_ch), npd)
         alpha = np.empty((height, width), npd)

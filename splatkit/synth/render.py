@@ -195,6 +195,7 @@ def render_image(
             tri = geo.faces[hit["prim"][sel][k]]
             bu, bv = hit["uv"][sel][k, 0:1], hit["uv"][sel][k, 1:2]
             vn = geo.vertex_normals
+            assert vn is not None  # smooth: the geometry has vertex normals
             n[k] = (1 - bu - bv) * vn[tri[:, 0]] + bu * vn[tri[:, 1]] + bv * vn[tri[:, 2]]
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
     n *= -np.sign(np.einsum("ij,ij->i", n, view[sel]) + 1e-12)[:, None]  # two-sided: face the viewer

@@ -131,17 +131,21 @@ def _combine(back, x, y, scale, grad):
 
 
 _SCRATCH = threading.local()
+_MAX_SCRATCH = 36  # six buffers per image shape
 
 
 def _scratch(name: str, shape: tuple[int, ...]) -> np.ndarray:
-    """A reused float64 array of ``shape`` (contents undefined), one per thread and name.
+    """A reused float64 array of ``shape`` (contents undefined), one per thread, name and shape.
 
-    Fresh arrays of a few MB cost their page faults on every call, as much as the blur itself.
+    Fresh arrays of a few MB cost their page faults on every call, as much as the blur itself. One
+    per shape: the change stage alternates an RGB loss and a one-channel loss every step.
     """
     store = _SCRATCH.__dict__
-    buf = store.get(name)
-    if buf is None or buf.shape != shape:
-        buf = store[name] = np.empty(shape)
+    buf = store.get((name, shape))
+    if buf is None:
+        if len(store) >= _MAX_SCRATCH:  # many image sizes (an evaluation over mixed captures): start over
+            store.clear()
+        buf = store[(name, shape)] = np.empty(shape)
     return buf
 
 

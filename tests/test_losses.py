@@ -100,3 +100,16 @@ def test_numba_ssim_refuses_what_it_cannot_take():
     yg = y.clone().requires_grad_()
     ssim(x, yg).backward()
     assert yg.grad is not None
+
+
+def test_numba_ssim_alternating_image_shapes_keep_their_own_buffers():
+    """The change stage alternates an RGB and a one-channel loss: each call is right, in any order."""
+    pairs = [_pair((3, 30, 40), seed=6, dtype=torch.float64), _pair((1, 30, 40), seed=7, dtype=torch.float64),
+             _pair((3, 22, 17), seed=8, dtype=torch.float64)]
+    for x, y in pairs + pairs[::-1]:
+        xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+        ssim(xa, y, implementation="torch").backward()
+        value = ssim(xb, y, implementation="numba")
+        value.backward()
+        torch.testing.assert_close(value, ssim(x, y, implementation="torch"), rtol=0, atol=1e-13)
+        torch.testing.assert_close(xb.grad, xa.grad, rtol=1e-9, atol=1e-15)

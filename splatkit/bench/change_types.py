@@ -53,18 +53,9 @@ def change_pixels(instance_dir: str | Path, suite: str = "paslcd-like") -> dict[
     return out
 
 
-def _resized(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``mask`` at ``size`` (W, H) as the ground truth is resized for the evaluation (nearest)."""
-    from PIL import Image
-
-    if mask.shape[::-1] == tuple(size):
-        return mask
-    return np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize(size, Image.Resampling.NEAREST)) > 127
-
-
 def run_recall(run_dir: str | Path, instance_dir: str | Path, suite: str = "paslcd-like") -> list[dict[str, Any]]:
     """Per change type and method of one run: ``n_pixels`` (true) and ``n_found`` (marked by the method)."""
-    from splatkit.datasets.images import load_mask
+    from splatkit.datasets.images import load_mask, resize_mask
 
     run_dir = Path(run_dir)
     counts: dict[tuple[str, str], list[int]] = {}
@@ -75,7 +66,7 @@ def run_recall(run_dir: str | Path, instance_dir: str | Path, suite: str = "pasl
                 continue
             pred = load_mask(path)
             for kind, pixels in per_change:
-                pixels = _resized(pixels, pred.shape[::-1])
+                pixels = resize_mask(pixels, pred.shape[::-1])
                 c = counts.setdefault((kind, method), [0, 0])
                 c[0] += int(pixels.sum())
                 c[1] += int((pixels & pred).sum())

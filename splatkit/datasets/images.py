@@ -224,11 +224,23 @@ def load_mask(path, size: tuple[int, int] | None = None) -> np.ndarray:
     -------
     (H, W) bool
     """
-    img = _open(path, size)
-    img = img.convert("L")
-    if size is not None and tuple(img.size) != tuple(size):
-        img = img.resize((int(size[0]), int(size[1])), Image.Resampling.NEAREST)
+    img = _open(path, size).convert("L")
+    if size is not None:
+        img = _resize_nearest(img, size)
     return np.asarray(img) > 127
+
+
+def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A (H, W) bool mask at ``size`` (width, height), sampled as :func:`load_mask` resizes (nearest)."""
+    if mask.shape[::-1] == tuple(size):
+        return mask
+    return np.asarray(_resize_nearest(Image.fromarray(mask.astype(np.uint8) * 255), size)) > 127
+
+
+def _resize_nearest(img: Image.Image, size: tuple[int, int]) -> Image.Image:
+    if tuple(img.size) == tuple(size):
+        return img
+    return img.resize((int(size[0]), int(size[1])), Image.Resampling.NEAREST)
 
 
 def _atomic_save(path, img: Image.Image) -> None:

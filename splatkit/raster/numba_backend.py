@@ -59,7 +59,7 @@ from numba.np import numpy_support
 
 from splatkit.raster.numba_project import project_gaussians, sh_colors
 from splatkit.raster.numba_threads import configure_numba
-from splatkit.raster.projection import TILE, Projected, TileBins, tile_rects
+from splatkit.raster.projection import TILE, Projected, TileBins
 from splatkit.raster.torch_backend import ALPHA_MAX, ALPHA_MIN, POWER_MIN, T_MIN
 
 configure_numba()
@@ -68,6 +68,8 @@ configure_numba()
 __all__ = ["composite", "bin_gaussians", "project_gaussians", "sh_colors"]
 
 _JIT = dict(cache=True, fastmath=False, nogil=True)
+
+_NO_LIMIT = 1 << 40  # pixel coordinates are clamped far inside int64 before rounding
 
 # Index of each constant in the ``consts`` array handed to the kernels in the inputs' dtype
 # (numba would promote a float32 expression with a Python float literal to float64).
@@ -126,8 +128,6 @@ def _footprints_kernel(means2d, conics, opacities, x_opacities, has_extra, eps, 
             boxes[g, 2], boxes[g, 3] = _span(means2d[g, 1] - ey, means2d[g, 1] + ey, 0, _NO_LIMIT)
 
 
-_NO_LIMIT = 1 << 40  # pixel coordinates are clamped far inside int64 before rounding
-
 
 @njit(**_JIT)
 def _span(lo, hi, start, size):
@@ -159,11 +159,7 @@ def _falloff_offsets_kernel(gids, tile_ranges, tiles_x, width, height, footprint
         tx0, ty0 = (tile % tiles_x) * TILE, (tile // tiles_x) * TILE
         tw, th = min(TILE, width - tx0), min(TILE, height - ty0)
         for k in range(tile_ranges[tile], tile_ranges[tile + 1]):
-            g = gids[k]
-            if footprints[g, 0] < 0.0:
-                sizes[k + 1] = 0
-                continue
-            y0, y1, x0, x1 = _tile_box(boxes, g, tx0, ty0, tw, th)
+            y0, y1, x0, x1 = _tile_box(boxes, gids[k], tx0, ty0, tw, th)  # empty where nothing is seen
             sizes[k + 1] = (y1 - y0) * (x1 - x0)
 
 
@@ -606,7 +602,9 @@ class _Composite(torch.autograd.Function):
         grad_gauss = np.zeros((n, grad_isect.shape[1]))
         _reduce_kernel(gids, grad_isect, grad_gauss)
         grad = torch.from_numpy(grad_gauss).to(ctx.dtype)
-        grad_background = torch.from_numpy((upstream[0] * t_end[..., None]).sum((0, 1))).to(ctx.dtype)
+        grad_background = None
+        if ctx.needs_input_grad[4]:
+            grad_background = torch.from_numpy((upstream[0] * t_end[..., None]).sum((0, 1))).to(ctx.dtype)
         return (grad[:, _G_MX:_G_MY + 1], grad[:, _G_A:_G_C + 1], grad[:, _G_O],
                 grad[:, _G_COLORS:_G_COLORS + n_ch], grad_background,
                 grad[:, _G_COLORS + n_ch:], grad[:, _G_XO], None, None, None, None, None, None, None, None)
@@ -677,6 +675,26 @@ def composite(
 
 
 # ---------------------------------------------------------------------------------------------- binning
+@njit(parallel=True, **_JIT)
+def _tile_rects_kernel(means2d, radii, tile, tiles_x, tiles_y, x0, y0, x1, y1):
+    """:func:`~splatkit.raster.projection.tile_rects` of every Gaussian into ``x0, y0, x1, y1`` (N,) int64.
+
+    The reference's arithmetic in the dtype of ``means2d`` (``tile`` is a scalar of it), clamped as
+    floats before the conversion to integers, so every non-empty rectangle is the reference's and
+    the bins are identical (tested). A culled Gaussian (radius 0) gets the empty rectangle at 0.
+    """
+    for g in prange(means2d.shape[0]):
+        if radii[g] <= 0:
+            x0[g] = y0[g] = x1[g] = y1[g] = 0
+            continue
+        r = _like(radii[g], tile)
+        u, v = means2d[g, 0], means2d[g, 1]
+        x0[g] = int(min(max(np.floor((u - r) / tile), 0.0), tiles_x))
+        x1[g] = int(min(max(np.floor((u + r) / tile) + 1.0, 0.0), tiles_x))
+        y0[g] = int(min(max(np.floor((v - r) / tile), 0.0), tiles_y))
+        y1[g] = int(min(max(np.floor((v + r) / tile) + 1.0, 0.0), tiles_y))
+
+
 @njit(**_JIT)
 def _bin_kernel(order, x0, y0, x1, y1, tiles_x, n_tiles):
     """Counting sort of the (Gaussian, tile) intersections by tile, Gaussians visited in ``order``.
@@ -753,14 +771,15 @@ def depth_order(depths: np.ndarray) -> np.ndarray:
 def bin_gaussians(projected: Projected, width: int, height: int) -> TileBins:
     """:func:`splatkit.raster.projection.bin_gaussians` (the reference) with a numba counting sort.
 
-    Same tile rectangles (the reference's :func:`~splatkit.raster.projection.tile_rects`), same
-    stable depth order, hence identical ``gaussian_ids`` and ``tile_ranges`` (tested for equality).
+    Same tile rectangles (the reference's :func:`~splatkit.raster.projection.tile_rects`, computed in
+    :func:`_tile_rects_kernel`), same stable depth order, hence identical ``gaussian_ids`` and
+    ``tile_ranges`` (tested for equality).
     """
     tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
-    with torch.no_grad():
-        x0, y0, x1, y1 = tile_rects(projected.means2d, projected.radii, width, height)
-        # Empty rectangles (x1 == x0, or y1 <= y0) contribute nothing in the kernel's loops.
-        order = depth_order(projected.depths.detach().numpy())
-    ids, ranges = _bin_kernel(order, x0.numpy(), y0.numpy(), x1.numpy(), y1.numpy(), tiles_x,
-                              tiles_x * tiles_y)
+    means2d = _np(projected.means2d)
+    rects = np.empty((4, means2d.shape[0]), np.int64)
+    _tile_rects_kernel(means2d, _np(projected.radii), means2d.dtype.type(TILE), tiles_x, tiles_y, *rects)
+    # Empty rectangles (x1 == x0, or y1 <= y0) contribute nothing in the kernel's loops.
+    order = depth_order(_np(projected.depths))
+    ids, ranges = _bin_kernel(order, *rects, tiles_x, tiles_x * tiles_y)
     return TileBins(torch.from_numpy(ids), torch.from_numpy(ranges), tiles_x, tiles_y)

@@ -15,7 +15,7 @@ mean SSIM's gradient needs no autograd graph: with ``S`` the SSIM map of the blu
 
 ``B`` the blur, so the forward computes the three partial maps and the gradient at once. All
 arithmetic is float64 (inputs of either float dtype): at 240x135 RGB the value and gradient take
-about a quarter of the dense products' time.
+3.2 ms against the dense products' 7.5 ms forward + backward (2.4x; one thread of torch, two of numba).
 """
 
 from __future__ import annotations

@@ -98,9 +98,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor, implementation: str = "auto") -> torc
     if implementation != "torch" and _numba_applies(x, y, implementation == "numba"):
         from splatkit.ssim_numba import fused_ssim
 
-        if min(x.shape[-2:]) <= WINDOW // 2:
-            raise ValueError(f"ssim: images must be larger than {WINDOW // 2} pixels on each side for reflect padding")
-        return fused_ssim(x, y)
+        return fused_ssim(x, y)  # its band tables come from blur_matrix, which rejects images too small
     return ssim_map(x, y).mean()
 
 

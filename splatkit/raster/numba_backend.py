@@ -128,7 +128,6 @@ def _footprints_kernel(means2d, conics, opacities, x_opacities, has_extra, eps, 
             boxes[g, 2], boxes[g, 3] = _span(means2d[g, 1] - ey, means2d[g, 1] + ey, 0, _NO_LIMIT)
 
 
-
 @njit(**_JIT)
 def _span(lo, hi, start, size):
     """Indices ``[j0, j1)`` (from ``start``, within ``[0, size)``) of the pixel centres ``j + 0.5`` in ``[lo, hi]``.

@@ -361,3 +361,17 @@ def test_align_to_reference_recovers_a_similarity():
     assert scale == pytest.approx(1 / s_e)
     assert max(e["rotation_deg"] for e in errors.values()) < 1e-6
     assert max(e["center"] for e in errors.values()) < 1e-9
+
+
+def test_registration_report_writes_non_finite_metrics_as_null(tmp_path):
+    """A NaN metric (an image or model without one) is JSON null, not a crash of the strict writer."""
+    import json
+
+    from splatkit.sfm.report import _write_report
+
+    path = tmp_path / "report.json"
+    _write_report(path, [], 10, 0, {"median_deg": float("nan")}, {"map": 1.0},
+                  reference_mapping=[{"disagreement_deg": float("inf"), "ok": 1.5}])
+    doc = json.loads(path.read_text())
+    assert doc["reference_drift"] == {"median_deg": None}
+    assert doc["reference_mapping"] == [{"disagreement_deg": None, "ok": 1.5}]

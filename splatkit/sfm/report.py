@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -122,7 +123,18 @@ def _write_report(path: Path, reports, n_points, n_pruned, drift, timings, refer
         "unregistered": [r.name for r in reports if not r.registered],
         "images": [asdict(r) for r in reports],
     }
-    path.write_text(json.dumps(doc, indent=1, allow_nan=False, default=str) + "\n")
+    path.write_text(json.dumps(_finite_or_null(doc), indent=1, allow_nan=False, default=str) + "\n")
+
+
+def _finite_or_null(value):
+    """``value`` with every NaN or infinite float (a metric of an image or model that has none) as None (JSON null)."""
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _summarise(result: RegistrationResult, progress: bool) -> None:

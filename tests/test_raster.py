@@ -6,7 +6,7 @@ import torch
 
 from splatkit import Camera, Gaussians
 from splatkit.gaussians import SH_C0, logit, rgb_to_sh
-from splatkit.raster import Stream, change_stream, rasterize
+from splatkit.raster import Stream, change_stream, project_view, rasterize
 from splatkit.raster.projection import project_gaussians
 
 
@@ -185,3 +185,44 @@ def test_means2d_gradient_is_exposed():
     out.rgb.sum().backward()
     assert out.means2d.grad is not None and out.means2d.grad.shape == (10, 2)
     assert float(out.means2d.grad[out.radii > 0].abs().sum()) > 0
+
+
+def _frozen_geometry_render(g, cam, backend, geometry, rgb):
+    """Outputs and gradients of a change-stream render whose colours and change channels train."""
+    tensors = {k: v.detach().clone().requires_grad_(k.startswith(("sh_", "change", "opacity")))
+               for k, v in g.tensors().items()}
+    model = Gaussians(**tensors)
+    out = rasterize(model, cam, extra={"change": change_stream(model, cam)}, rgb=rgb, backend=backend,
+                    geometry=geometry)
+    loss = (out.extra["change"] ** 2).sum() + out.extra_alpha["change"].sum()
+    if rgb:
+        loss = loss + (out.rgb ** 2).sum() + out.alpha.sum() + out.depth.sum()
+    loss.backward()
+    images = [out.extra["change"]] + ([out.rgb, out.alpha, out.depth] if rgb else [])
+    return images + [t.grad for t in tensors.values() if t.grad is not None]
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+@pytest.mark.parametrize("rgb", [True, False])
+def test_view_geometry_renders_and_differentiates_as_without(backend, rgb):
+    g = random_scene(60, np.random.default_rng(7)).with_change(0, value=0.4, opacity=0.3)
+    cam = axis_camera(width=45, height=37)
+    geometry = project_view(g, cam, backend=backend)
+    reused = _frozen_geometry_render(g, cam, backend, geometry, rgb)
+    fresh = _frozen_geometry_render(g, cam, backend, None, rgb)
+    assert len(reused) == len(fresh) >= (1 + 3 * rgb) + 2  # the images, and at least the change channels' grads
+    for a, b in zip(reused, fresh):
+        assert torch.equal(a, b)
+
+
+def test_view_geometry_refuses_what_it_was_not_projected_for():
+    g = random_scene(30, np.random.default_rng(8))
+    cam = axis_camera()
+    geometry = project_view(g, cam, backend="torch")
+    with pytest.raises(ValueError, match="48x32 camera, camera 'axis' is 40x32"):
+        rasterize(g, axis_camera(width=40), geometry=geometry, backend="torch")
+    with pytest.raises(ValueError, match="holds 30 Gaussians, the model 20"):
+        rasterize(random_scene(20, np.random.default_rng(8)), cam, geometry=geometry, backend="torch")
+    g.means.requires_grad_(True)
+    with pytest.raises(ValueError, match="frozen geometry, but means require a gradient"):
+        rasterize(g, cam, geometry=geometry, backend="torch")

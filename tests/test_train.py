@@ -144,6 +144,28 @@ def test_change_only_training_leaves_colours_untouched():
     assert not torch.equal(out.change, g.change)
 
 
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_change_only_training_projects_each_view_once_with_the_same_result(backend, monkeypatch):
+    import splatkit.train as train
+
+    gt = textured_wall(n_side=12)
+    views = wall_views(gt, n=3, size=(32, 24))
+    g = gt.with_change(0, value=0.0, opacity=0.1)
+    target = torch.zeros(24, 32)
+    target[6:18, 8:24] = 1.0
+    change_views = [TrainView(v.camera, None, target) for v in views]
+    cfg = TrainConfig(iterations=12, train_colors=False, backend=backend)
+    calls = []
+    project_view = train.project_view
+    monkeypatch.setattr(train, "project_view", lambda *a, **k: calls.append(a[1].name) or project_view(*a, **k))
+    cached = fit(g, change_views, cfg, progress=False).gaussians
+    assert sorted(calls) == sorted(v.camera.name for v in views)
+    monkeypatch.setattr(train, "_geometry", lambda *a: None)  # project and bin at every step
+    fresh = fit(g, change_views, cfg, progress=False).gaussians
+    for name, tensor in cached.tensors().items():
+        assert torch.equal(tensor, fresh.tensors()[name]), name
+
+
 def test_fit_rejects_bad_input():
     with pytest.raises(ValueError, match="no training views"):
         fit(textured_wall(4), [], TrainConfig(iterations=1), progress=False)

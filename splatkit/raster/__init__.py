@@ -27,7 +27,7 @@ import torch
 from splatkit.cameras import Camera
 from splatkit.errors import ConfigError
 from splatkit.gaussians import Gaussians
-from splatkit.raster.projection import bin_gaussians, project_gaussians
+from splatkit.raster.projection import Projected, TileBins, bin_gaussians, project_gaussians
 from splatkit.raster.sh import eval_sh
 
 BACKENDS = {
@@ -38,7 +38,8 @@ BACKENDS = {
 #: Backends whose kernels run only on CPU tensors / only on CUDA tensors.
 CPU_ONLY, CUDA_ONLY = ("numba",), ("gsplat",)
 
-__all__ = ["RenderOutput", "Stream", "rasterize", "change_stream", "resolve_backend", "camera_tensors"]
+__all__ = ["RenderOutput", "Stream", "ViewGeometry", "rasterize", "project_view", "change_stream", "resolve_backend",
+           "camera_tensors"]
 
 
 @dataclass
@@ -84,6 +85,30 @@ class RenderOutput:
     extra_alpha: dict[str, torch.Tensor] = field(default_factory=dict)
     radii: torch.Tensor | None = None
     means2d: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class ViewGeometry:
+    """The screen-space Gaussians of one camera and their tile bins, for training with frozen geometry.
+
+    The change-only fine-tune and the relighting fit train colours or change channels of Gaussians
+    whose means, rotations and scales do not move: :func:`project_view` once per camera, then
+    ``rasterize(..., geometry=...)`` at every step skips the projection and the binning (the same
+    outputs and gradients, bit for bit; tested).
+
+    Attributes
+    ----------
+    projected : Projected
+        Detached (no gradient flows to the geometry).
+    bins : TileBins
+    width, height : int
+        The camera's image size in pixels.
+    """
+
+    projected: Projected
+    bins: TileBins
+    width: int
+    height: int
 
 
 def resolve_backend(name: str, device: torch.device | str = "cpu") -> str:
@@ -159,6 +184,7 @@ def rasterize(
     backend: str = "auto",
     check_finite: bool = True,
     rgb: bool = True,
+    geometry: ViewGeometry | None = None,
 ) -> RenderOutput:
     """Render Gaussians into one camera.
 
@@ -184,6 +210,10 @@ def rasterize(
     rgb : bool
         False: composite only the extra stream; ``rgb``, ``alpha`` and ``depth`` of the output are
         None and the colour SH is not evaluated (change-only training does about half the work).
+    geometry : ViewGeometry, optional
+        This camera's :func:`project_view` of the same Gaussians, reused while their means,
+        rotations and scales are frozen (``ValueError`` if they require a gradient, or the camera
+        size or the Gaussian count differ). gsplat ignores it.
 
     Returns
     -------
@@ -216,11 +246,13 @@ def rasterize(
         # gsplat projects, evaluates the SH and bins in its own fused kernels.
         return render(gaussians, viewmat, K, width, height, bg, degree, extra, rgb=rgb)
     module = importlib.import_module(BACKENDS[resolved])
-    # A backend may bring fused projection / SH kernels; they must equal the reference's (tested).
-    project = getattr(module, "project_gaussians", project_gaussians)
-    projected = project(gaussians.means, gaussians.quats, gaussians.scales, viewmat, K, width, height)
-    if projected.means2d.requires_grad:
-        projected.means2d.retain_grad()
+    if geometry is None:
+        projected, bins = _project_and_bin(module, gaussians, viewmat, K, width, height)
+        if projected.means2d.requires_grad:
+            projected.means2d.retain_grad()
+    else:
+        _check_geometry(geometry, gaussians, camera)
+        projected, bins = geometry.projected, geometry.bins
     if not rgb:
         colors = projected.depths.new_zeros(len(gaussians), 3)  # not composited
     elif hasattr(module, "sh_colors"):
@@ -229,8 +261,6 @@ def rasterize(
         colors = eval_sh(degree, gaussians.sh, view_directions(gaussians.means, center))
     colors_depth = torch.cat([colors, projected.depths[:, None]], dim=1)
     bg_depth = torch.cat([bg, bg.new_zeros(1)])
-    # A backend may bring its own binning; it must equal the reference's (tested).
-    bins = getattr(module, "bin_gaussians", bin_gaussians)(projected, width, height)
     composite = module.composite
 
     (name, stream), = extra.items() if extra else ((None, None),)
@@ -248,6 +278,49 @@ def rasterize(
         out.extra[name] = extra_image.permute(2, 0, 1)
         out.extra_alpha[name] = extra_alpha
     return out
+
+
+@torch.no_grad()
+def project_view(gaussians: Gaussians, camera: Camera, *, backend: str = "auto") -> ViewGeometry:
+    """Project and bin ``gaussians`` for ``camera`` once, for ``rasterize(..., geometry=...)``.
+
+    Parameters
+    ----------
+    gaussians : Gaussians
+        The model whose geometry stays fixed while the result is used.
+    camera : Camera
+    backend : str
+        The backend whose projection and binning kernels are used (as :func:`rasterize`); gsplat
+        brings its own and ignores the result.
+
+    Returns
+    -------
+    ViewGeometry
+    """
+    viewmat, K, _ = camera_tensors(camera, gaussians.device, gaussians.means.dtype)
+    module = importlib.import_module(BACKENDS[resolve_backend(backend, gaussians.device)])
+    projected, bins = _project_and_bin(module, gaussians, viewmat, K, camera.width, camera.height)
+    return ViewGeometry(projected, bins, camera.width, camera.height)
+
+
+def _project_and_bin(module, gaussians: Gaussians, viewmat, K, width: int, height: int) -> tuple[Projected, TileBins]:
+    """A backend's projection and binning (its own kernels where it has them; they equal the reference's, tested)."""
+    project = getattr(module, "project_gaussians", project_gaussians)
+    projected = project(gaussians.means, gaussians.quats, gaussians.scales, viewmat, K, width, height)
+    return projected, getattr(module, "bin_gaussians", bin_gaussians)(projected, width, height)
+
+
+def _check_geometry(geometry: ViewGeometry, gaussians: Gaussians, camera: Camera) -> None:
+    if (geometry.width, geometry.height) != (camera.width, camera.height):
+        raise ValueError(f"rasterize: geometry was projected for a {geometry.width}x{geometry.height} camera, "
+                         f"camera {camera.name!r} is {camera.width}x{camera.height}; project_view this camera")
+    if geometry.projected.means2d.shape[0] != len(gaussians):
+        raise ValueError(f"rasterize: geometry holds {geometry.projected.means2d.shape[0]} Gaussians, the model "
+                         f"{len(gaussians)}; project_view the model again after densification or pruning")
+    trained = [name for name in ("means", "quats", "log_scales") if getattr(gaussians, name).requires_grad]
+    if trained:
+        raise ValueError(f"rasterize: geometry= is for frozen geometry, but {', '.join(trained)} require a "
+                         "gradient (it would not flow); render without geometry=")
 
 
 def _empty_output(bg, width, height, extra, device, dtype) -> RenderOutput:

@@ -375,3 +375,19 @@ def test_registration_report_writes_non_finite_metrics_as_null(tmp_path):
     doc = json.loads(path.read_text())
     assert doc["reference_drift"] == {"median_deg": None}
     assert doc["reference_mapping"] == [{"disagreement_deg": None, "ok": 1.5}]
+
+
+def test_a_model_or_image_without_3d_points_has_no_reprojection_error():
+    """None, not NaN: a mean over no correspondences does not exist."""
+    from types import SimpleNamespace
+
+    from splatkit.sfm.stages import _image_stats, _model_summary
+
+    empty = SimpleNamespace(num_points3D=lambda: 0, num_reg_images=lambda: 4,
+                            compute_mean_reprojection_error=lambda: float("nan"))
+    assert _model_summary(empty) == {"registered": 4, "reprojection_error_px": None}
+    mapped = SimpleNamespace(num_points3D=lambda: 50, num_reg_images=lambda: 4,
+                             compute_mean_reprojection_error=lambda: 0.123456)
+    assert _model_summary(mapped) == {"registered": 4, "reprojection_error_px": 0.1235}
+    untracked = SimpleNamespace(points2D=[SimpleNamespace(has_point3D=lambda: False)] * 3)
+    assert _image_stats(None, untracked) == (0, None)

@@ -295,11 +295,7 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
     if mapper in ("auto", "global"):
         models["global"] = _map_global(db, images, work, ref, seed=seed, progress=progress)
     usable = {k: r for k, r in models.items() if r is not None and r.num_reg_images() >= 2}
-    summary: dict[str, Any] = {
-        k: None if r is None else {"registered": r.num_reg_images(),
-                                   "reprojection_error_px": round(float(r.compute_mean_reprojection_error()), 4)}
-        for k, r in models.items()
-    }
+    summary: dict[str, Any] = {k: None if r is None else _model_summary(r) for k, r in models.items()}
     if not usable:
         inliers = _verified_inliers(db)
         pairs = sorted(
@@ -323,7 +319,8 @@ def _map_reference(db: Path, images: Path, work: Path, ref: list[str], *, mapper
             summary["disagreement_note"] = (f"not compared: the models share fewer than {min_shared} of the "
                                             f"{len(ref)} reference images, or their centres are degenerate")
         _say(progress, "reference models: " + ", ".join(
-            f"{k} {v['registered']}/{len(ref)} images, {v['reprojection_error_px']:.3f} px"
+            f"{k} {v['registered']}/{len(ref)} images, "
+            + ("no 3D points" if v["reprojection_error_px"] is None else f"{v['reprojection_error_px']:.3f} px")
             for k, v in summary.items() if isinstance(v, dict)) + f" -> {chosen}")
         if disagreement is not None and disagreement > DISAGREEMENT_WARN_DEG:
             summary["warning"] = (
@@ -387,11 +384,18 @@ def _reference_drift(before, after) -> float:
     return float(max(d, default=0.0))
 
 
-def _image_stats(rec, image) -> tuple[int, float]:
-    """(number of 2D-3D correspondences, mean reprojection error in pixels) of a registered image."""
+def _model_summary(rec) -> dict[str, Any]:
+    """Registered images and mean reprojection error (px; None for a model without 3D points) of a model."""
+    error = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() > 0 else math.nan
+    return {"registered": rec.num_reg_images(),
+            "reprojection_error_px": round(error, 4) if math.isfinite(error) else None}
+
+
+def _image_stats(rec, image) -> tuple[int, float | None]:
+    """(number of 2D-3D correspondences, mean reprojection error in px or None without any) of a registered image."""
     pts = [p for p in image.points2D if p.has_point3D()]
     if not pts:
-        return 0, float("nan")
+        return 0, None
     xy = np.array([p.xy for p in pts], dtype=np.float64)
     xyz = np.array([rec.points3D[p.point3D_id].xyz for p in pts], dtype=np.float64)
     proj = rec.cameras[image.camera_id].img_from_cam(image.cam_from_world() * xyz, check_cheirality=False)

@@ -37,7 +37,7 @@ import torch
 
 from splatkit.cameras import Camera
 from splatkit.gaussians import SH_C0, Gaussians
-from splatkit.raster import project_view, rasterize
+from splatkit.raster import ViewGeometries, rasterize
 
 RelightMode = Literal["none", "affine", "gain", "sh"]
 #: The modes of :func:`relight_renders` (see the module docstring).
@@ -226,15 +226,13 @@ def relight(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, config:
     losses = []
     from tqdm.auto import tqdm
 
-    geometries = {}  # the geometry is frozen: each camera's projection and bins once
+    geometries = ViewGeometries(backend)  # the geometry is frozen: each camera's projection and bins once
     for step in tqdm(range(config.iterations), desc="relight", disable=not progress, leave=False):
         if not order:
             order = list(rng.permutation(len(cameras)))
         b = order.pop()
-        if b not in geometries:
-            geometries[b] = project_view(base, cameras[b], backend=backend)
         out = rasterize(_model(base, params, config), cameras[b], backend=backend, check_finite=False,
-                        geometry=geometries[b])
+                        geometry=geometries.get(b, base, cameras[b]))
         assert out.rgb is not None  # rendered with rgb=True
         loss = cauchy_loss(apply_affine(out.rgb, affine[b]), targets[b], config.scale)
         if pairs is not None:

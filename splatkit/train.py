@@ -31,7 +31,7 @@ from splatkit.densify import DensifyStats, densify_and_prune, reset_opacities
 from splatkit.errors import ConfigError
 from splatkit.gaussians import Gaussians
 from splatkit.losses import photometric_loss, psnr
-from splatkit.raster import ViewGeometry, change_stream, project_view, rasterize, resolve_backend
+from splatkit.raster import ViewGeometries, change_stream, rasterize, resolve_backend
 
 
 @dataclass
@@ -342,7 +342,7 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
     order: list[int] = []
     # Only the change channels train (no densification): each view's projection and bins are fixed.
     frozen_geometry = not config.train_colors and resolve_backend(config.backend, device) != "gsplat"
-    geometries: dict[int, ViewGeometry] = {}
+    geometries = ViewGeometries(config.backend) if frozen_geometry else None
     label = progress if isinstance(progress, str) else "fit"
     last_step = config.start_step + config.iterations
     bar = tqdm(range(config.start_step + 1, last_step + 1), desc=label, disable=not progress, dynamic_ncols=True,
@@ -364,8 +364,8 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
         out = rasterize(
             g, view.camera, background=background, sh_degree=sh_degree,
             extra={"change": change_stream(g, view.camera)} if use_change else None, backend=config.backend,
-            check_finite=False, rgb=use_rgb, geometry=_geometry(geometries, index, g, view.camera, config.backend)
-            if frozen_geometry else None,
+            check_finite=False, rgb=use_rgb,
+            geometry=None if geometries is None else geometries.get(index, g, view.camera),
         )
         loss = _view_loss(out, view, config.lambda_dssim, device)
         if not loss.requires_grad:
@@ -397,14 +397,6 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
     bar.close()
     result.gaussians = opt.gaussians.detach()
     return result
-
-
-def _geometry(cache: dict[int, ViewGeometry], key: int, gaussians: Gaussians, camera: Camera,
-              backend: str) -> ViewGeometry:
-    """``cache[key]``, projected on first use (:func:`splatkit.raster.project_view`)."""
-    if key not in cache:
-        cache[key] = project_view(gaussians, camera, backend=backend)
-    return cache[key]
 
 
 def _view_loss(out, view: TrainView, lambda_dssim: float, device: torch.device) -> torch.Tensor:

@@ -6,7 +6,7 @@ import torch
 
 from splatkit import Camera, Gaussians
 from splatkit.gaussians import SH_C0, logit, rgb_to_sh
-from splatkit.raster import Stream, change_stream, project_view, rasterize
+from splatkit.raster import Stream, ViewGeometries, change_stream, project_view, rasterize
 from splatkit.raster.projection import project_gaussians
 
 
@@ -226,3 +226,16 @@ def test_view_geometry_refuses_what_it_was_not_projected_for():
     g.means.requires_grad_(True)
     with pytest.raises(ValueError, match="frozen geometry, but means require a gradient"):
         rasterize(g, cam, geometry=geometry, backend="torch")
+
+
+def test_view_geometries_project_each_key_once():
+    g = random_scene(30, np.random.default_rng(9))
+    near, wide = axis_camera(), axis_camera(width=40)
+    geometries = ViewGeometries("torch")
+    first = geometries.get("near", g, near)
+    assert geometries.get("near", g, near) is first and len(geometries) == 1
+    other = geometries.get("wide", g, wide)
+    assert len(geometries) == 2 and other.width == 40
+    expected = project_view(g, near, backend="torch")
+    assert torch.equal(first.bins.gaussian_ids, expected.bins.gaussian_ids)
+    assert torch.equal(first.projected.means2d, expected.projected.means2d)

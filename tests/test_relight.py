@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from splatkit import raster
 from splatkit.cameras import Camera
 from splatkit.gaussians import Gaussians
 from splatkit.raster import rasterize
@@ -168,16 +169,14 @@ def test_smoothness_keeps_a_fine_texture_out_of_the_gains():
 
 
 def test_the_fit_projects_each_camera_once_with_the_same_result(scene, monkeypatch):
-    import splatkit.relight as relight_module
-
     colors, shadow, recolor, cams = scene
     g, photos = _plane(colors), _photos(colors, shadow, recolor, cams)
     config = RelightConfig(iterations=2 * len(cams))
     calls = []
-    project_view = relight_module.project_view
-    monkeypatch.setattr(relight_module, "project_view", lambda *a, **k: calls.append(a[1]) or project_view(*a, **k))
+    project_view = raster.project_view
+    monkeypatch.setattr(raster, "project_view", lambda *a, **k: calls.append(a[1]) or project_view(*a, **k))
     cached = relight(g, cams, photos, config, backend="numba")
     assert len(calls) == len(cams)
-    monkeypatch.setattr(relight_module, "project_view", lambda *a, **k: None)  # project at every step
+    monkeypatch.setattr(raster.ViewGeometries, "get", lambda *a: None)  # project at every step
     fresh = relight(g, cams, photos, config, backend="numba")
     assert torch.equal(cached.gaussians.sh_dc, fresh.gaussians.sh_dc) and torch.equal(cached.affine, fresh.affine)

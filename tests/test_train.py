@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from splatkit import Camera, Gaussians
+from splatkit import Camera, Gaussians, raster
 from splatkit.densify import DensifyStats, densify_and_prune
 from splatkit.gaussians import logit, rgb_to_sh
 from splatkit.raster import rasterize
@@ -146,8 +146,6 @@ def test_change_only_training_leaves_colours_untouched():
 
 @pytest.mark.parametrize("backend", ["torch", "numba"])
 def test_change_only_training_projects_each_view_once_with_the_same_result(backend, monkeypatch):
-    import splatkit.train as train
-
     gt = textured_wall(n_side=12)
     views = wall_views(gt, n=3, size=(32, 24))
     g = gt.with_change(0, value=0.0, opacity=0.1)
@@ -156,11 +154,11 @@ def test_change_only_training_projects_each_view_once_with_the_same_result(backe
     change_views = [TrainView(v.camera, None, target) for v in views]
     cfg = TrainConfig(iterations=12, train_colors=False, backend=backend)
     calls = []
-    project_view = train.project_view
-    monkeypatch.setattr(train, "project_view", lambda *a, **k: calls.append(a[1].name) or project_view(*a, **k))
+    project_view = raster.project_view
+    monkeypatch.setattr(raster, "project_view", lambda *a, **k: calls.append(a[1].name) or project_view(*a, **k))
     cached = fit(g, change_views, cfg, progress=False).gaussians
     assert sorted(calls) == sorted(v.camera.name for v in views)
-    monkeypatch.setattr(train, "_geometry", lambda *a: None)  # project and bin at every step
+    monkeypatch.setattr(raster.ViewGeometries, "get", lambda *a: None)  # project and bin at every step
     fresh = fit(g, change_views, cfg, progress=False).gaussians
     for name, tensor in cached.tensors().items():
         assert torch.equal(tensor, fresh.tensors()[name]), name

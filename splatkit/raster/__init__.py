@@ -38,8 +38,8 @@ BACKENDS = {
 #: Backends whose kernels run only on CPU tensors / only on CUDA tensors.
 CPU_ONLY, CUDA_ONLY = ("numba",), ("gsplat",)
 
-__all__ = ["RenderOutput", "Stream", "ViewGeometry", "rasterize", "project_view", "change_stream", "resolve_backend",
-           "camera_tensors"]
+__all__ = ["RenderOutput", "Stream", "ViewGeometry", "ViewGeometries", "rasterize", "project_view", "change_stream",
+           "resolve_backend", "camera_tensors"]
 
 
 @dataclass
@@ -301,6 +301,33 @@ def project_view(gaussians: Gaussians, camera: Camera, *, backend: str = "auto")
     module = importlib.import_module(BACKENDS[resolve_backend(backend, gaussians.device)])
     projected, bins = _project_and_bin(module, gaussians, viewmat, K, camera.width, camera.height)
     return ViewGeometry(projected, bins, camera.width, camera.height)
+
+
+class ViewGeometries:
+    """Each view's :func:`project_view` of a model whose geometry stays fixed, computed on its first use.
+
+    The change-only fine-tune and the relighting fit render every view many times with the same
+    means, rotations and scales: ``geometries.get(key, gaussians, camera)`` projects and bins on
+    the first call for ``key`` and returns the same :class:`ViewGeometry` after.
+
+    Parameters
+    ----------
+    backend : str
+        As :func:`project_view`.
+    """
+
+    def __init__(self, backend: str = "auto") -> None:
+        self.backend = backend
+        self._views: dict[object, ViewGeometry] = {}
+
+    def get(self, key: object, gaussians: Gaussians, camera: Camera) -> ViewGeometry:
+        """The geometry of view ``key`` (``camera``), projected from ``gaussians`` on first use."""
+        if key not in self._views:
+            self._views[key] = project_view(gaussians, camera, backend=self.backend)
+        return self._views[key]
+
+    def __len__(self) -> int:
+        return len(self._views)
 
 
 def _project_and_bin(module, gaussians: Gaussians, viewmat, K, width: int, height: int) -> tuple[Projected, TileBins]:

@@ -15,7 +15,7 @@ import torch
 
 from splatkit import Camera, Gaussians
 from splatkit.raster import change_stream, numba_backend, rasterize, resolve_backend, torch_backend
-from splatkit.raster.projection import TileBins, bin_gaussians, project_gaussians
+from splatkit.raster.projection import Projected, TileBins, bin_gaussians, project_gaussians
 
 PARAMS = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest",
           "change", "change_opacity_logits")
@@ -414,3 +414,78 @@ def test_walking_boxes_whole_or_by_row_spans_gives_identical_renders_and_gradien
     for other in results[1:]:
         for a, b in zip(results[0], other):
             assert torch.equal(a, b)
+
+
+def _all_intersections(gids, tile_ranges, tiles_x, width, height, boxes):
+    """The bins as they are, dead intersections included (each with the cells of its tile box, maybe 0)."""
+    cells = np.zeros(gids.shape[0] + 1, np.int64)
+    for tile in range(tile_ranges.shape[0] - 1):
+        tx0, ty0, tw, th = numba_backend._tile_origin(tile, tiles_x, width, height)
+        for k in range(tile_ranges[tile], tile_ranges[tile + 1]):
+            y0, y1, x0, x1 = numba_backend._tile_box(boxes, gids[k], tx0, ty0, tw, th)
+            cells[k + 1] = (y1 - y0) * (x1 - x0)
+    return gids, tile_ranges, np.cumsum(cells)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_dropping_dead_intersections_and_packing_change_no_bit(monkeypatch, dtype):
+    """The kernels on the live intersections of Gaussians packed in first-seen order give the same renders
+    and gradients, bit for bit, as on every intersection of the bins in the model's own order."""
+    g, cam = scene(n=400, width=70, height=45, seed=32, dtype=dtype)
+    with torch.no_grad():
+        g.opacity_logits[:20] = -7.0  # below 1/255: seen nowhere, binned anyway
+        g.opacity_logits[20:80] = -3.5  # the opacity bound cuts the box well inside the 3-sigma square
+    dropped = []
+    live = numba_backend._live_intersections
+
+    def counting(gids, *args):
+        result = live(gids, *args)
+        dropped.append(gids.shape[0] - result[0].shape[0])
+        return result
+
+    results = []
+    for keep_all in (False, True):
+        if keep_all:
+            monkeypatch.setattr(numba_backend, "_live_intersections", _all_intersections)
+            monkeypatch.setattr(numba_backend, "_first_seen_order", lambda gids, n: (np.arange(n), gids))
+        else:
+            monkeypatch.setattr(numba_backend, "_live_intersections", counting)
+        gg, out = render(g, cam, "numba")
+        random_loss(out).backward()
+        results.append([out.rgb, out.alpha, out.depth, *out.extra.values()] + [getattr(gg, n).grad for n in PARAMS])
+    assert dropped and dropped[0] > 0
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+def test_storage_order_of_the_gaussians_changes_no_bit():
+    """Permuted screen-space Gaussians composite to the same bits and get the permuted gradients, bit for bit.
+
+    (On the raw composite: torch's own elementwise ops, such as ``sigmoid``, may round an element
+    differently at another position of a vectorised loop.)"""
+    g, cam = scene(n=300, seed=33)
+    viewmat = torch.tensor(cam.world_to_camera, dtype=torch.float32)
+    K = torch.tensor(cam.K, dtype=torch.float32)
+    with torch.no_grad():
+        p = project_gaussians(g.means, g.quats, g.scales, viewmat, K, cam.width, cam.height)
+        colors = torch.cat([torch.rand(len(g), 3, generator=torch.Generator().manual_seed(5)), p.depths[:, None]], 1)
+        inputs = (p.means2d, p.conics, g.opacities, colors, g.change, torch.sigmoid(g.change_opacity_logits))
+    perm = torch.from_numpy(np.random.default_rng(0).permutation(len(g)))
+    bg = torch.tensor([0.1, 0.2, 0.3, 0.0])
+    results = []
+    for order in (torch.arange(len(g)), perm):
+        leaves = [t[order].clone().requires_grad_(True) for t in inputs]
+        projected = Projected(leaves[0].detach(), leaves[1].detach(), p.depths[order], p.radii[order])
+        bins = numba_backend.bin_gaussians(projected, cam.width, cam.height)
+        m2d, conics, opacities, cols, x_values, x_opacities = leaves
+        outs = numba_backend.composite(m2d, conics, opacities, cols, bins, cam.width, cam.height, bg,
+                                       x_values, x_opacities)
+        gen = torch.Generator().manual_seed(6)
+        sum((t * torch.randn(t.shape, generator=gen)).sum() for t in outs).backward()
+        results.append((outs, [t.grad for t in leaves]))
+    (outs, grads), (outs_p, grads_p) = results
+    assert float(outs[1].detach().max()) > 0.5
+    for a, b in zip(outs, outs_p):
+        assert torch.equal(a, b)
+    for a, b in zip(grads, grads_p):
+        assert torch.equal(a[perm], b)

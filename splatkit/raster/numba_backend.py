@@ -26,6 +26,13 @@ changes *how* they are evaluated:
   in registers (it cannot rule out aliasing), cost a third of the backward.
   Where neither ``means2d`` nor ``conics`` needs a gradient (the fine-tune of the change channels
   alone) the geometry gradient is not computed.
+* **Only live intersections, packed Gaussians** (:func:`_live_intersections`, :func:`_first_seen_order`).
+  The bins give a Gaussian every tile its 3-sigma square touches; its pixel box, bounded by its
+  opacity as well, reaches fewer (about 40% of a trained model's intersections see no pixel of their
+  tile). Those are dropped before the kernels run -- they composite nothing and their gradients are
+  0 -- and the Gaussians left are copied, in the order the tiles first meet them, into packed
+  arrays, so a tile's next Gaussian is mostly near its last one in memory. Outputs and gradients are
+  the same bits as on the full bins in the model's order (tested); the backward is ~1.2x faster.
 * **Race-free gradients: per-intersection buffers.** A tile writes the gradient contributions of
   its Gaussians into the rows of an ``(intersections, D)`` buffer that belong to that tile (row
   ``k`` is intersection ``bins.gaussian_ids[k]`` of exactly one tile), so no two threads ever
@@ -109,16 +116,18 @@ def _footprint(a, b, c, opacity, eps):
 
 
 @njit(parallel=True, **_JIT)
-def _footprints_kernel(means2d, conics, opacities, x_opacities, has_extra, eps, out, boxes):
+def _footprints_kernel(means2d, conics, opacities, x_opacities, has_main, has_extra, eps, out, boxes):
     """:func:`_footprint` of every Gaussian into ``out`` (N, 5) float64: ``(ex, ey, w0, w1, shear)``,
     and its pixel box into ``boxes`` (N, 4) int64: columns ``[x0, x1)``, rows ``[y0, y1)``.
 
-    Once per call, not once per (Gaussian, tile) pair: a Gaussian touches about three tiles, and the
-    forward and the backward both read it.
+    Bounded by the larger opacity of the streams that composite. Once per call, not once per
+    (Gaussian, tile) pair: a Gaussian touches about three tiles, and the forward and the backward
+    both read it.
     """
+    zero = opacities.dtype.type(0.0)
     for g in prange(conics.shape[0]):
-        o = opacities[g]
-        xo = x_opacities[g] if has_extra else o
+        o = opacities[g] if has_main else zero
+        xo = x_opacities[g] if has_extra else zero
         ex, ey, out[g, 2], out[g, 3], out[g, 4] = _footprint(conics[g, 0], conics[g, 1], conics[g, 2], max(o, xo), eps)
         out[g, 0], out[g, 1] = ex, ey
         if ex < 0.0:
@@ -148,18 +157,98 @@ def _tile_box(boxes, g, tx0, ty0, tw, th):
     return y0, max(y0, y1), x0, max(x0, x1)
 
 
-@njit(parallel=True, **_JIT)
-def _falloff_offsets_kernel(gids, tile_ranges, tiles_x, width, height, footprints, boxes, sizes):
-    """``sizes[k + 1]``: the cells of intersection ``k``'s box in its tile (0 where nothing is seen).
+@njit(**_JIT)
+def _tile_origin(tile, tiles_x, width, height):
+    """Pixel origin ``(tx0, ty0)`` and size ``(tw, th)`` of ``tile`` (row-major; edge tiles are cut)."""
+    tx0, ty0 = (tile % tiles_x) * TILE, (tile // tiles_x) * TILE
+    return tx0, ty0, min(TILE, width - tx0), min(TILE, height - ty0)
 
-    Their running sum gives each intersection its block of the forward's saved falloffs.
+
+@njit(parallel=True, **_JIT)
+def _live_kernel(gids, tile_ranges, tiles_x, width, height, boxes, live_ranges, live_gids, cells, fill):
+    """The intersections whose pixel box reaches into their tile, in their order.
+
+    ``fill`` False: ``live_ranges[tile + 1]`` = their count per tile. ``fill`` True (with
+    ``live_ranges`` their running sum): their Gaussians into ``live_gids`` and the cells of each one's
+    box in its tile into ``cells[k + 1]`` (the running sum gives each its block of saved falloffs).
     """
     for tile in prange(tile_ranges.shape[0] - 1):
-        tx0, ty0 = (tile % tiles_x) * TILE, (tile // tiles_x) * TILE
-        tw, th = min(TILE, width - tx0), min(TILE, height - ty0)
+        tx0, ty0, tw, th = _tile_origin(tile, tiles_x, width, height)
+        n = 0
         for k in range(tile_ranges[tile], tile_ranges[tile + 1]):
-            y0, y1, x0, x1 = _tile_box(boxes, gids[k], tx0, ty0, tw, th)  # empty where nothing is seen
-            sizes[k + 1] = (y1 - y0) * (x1 - x0)
+            g = gids[k]
+            y0, y1, x0, x1 = _tile_box(boxes, g, tx0, ty0, tw, th)
+            if y1 > y0 and x1 > x0:
+                if fill:
+                    live_gids[live_ranges[tile] + n] = g
+                    cells[live_ranges[tile] + n + 1] = (y1 - y0) * (x1 - x0)
+                n += 1
+        if not fill:
+            live_ranges[tile + 1] = n
+
+
+@njit(**_JIT)
+def _first_seen_order(gids, n):
+    """The Gaussians of ``gids`` in the order of their first intersection, and ``gids`` renumbered in it.
+
+    Returns ``order`` (M,) int64 (each Gaussian of ``gids`` once) and ``local`` (I,) int64 with
+    ``order[local] == gids``.
+    """
+    rank = np.full(n, -1, np.int64)
+    order = np.empty(n, np.int64)
+    local = np.empty(gids.shape[0], np.int64)
+    m = 0
+    for k in range(gids.shape[0]):
+        g = gids[k]
+        if rank[g] < 0:
+            rank[g] = m
+            order[m] = g
+            m += 1
+        local[k] = rank[g]
+    return order[:m], local
+
+
+@njit(parallel=True, **_JIT)
+def _take_rows_kernel(src, order, out):
+    """``out[r] = src[order[r]]`` for 2-D ``src`` and ``out``."""
+    for r in prange(order.shape[0]):
+        g = order[r]
+        for d in range(src.shape[1]):
+            out[r, d] = src[g, d]
+
+
+def _take_rows(array: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``array[order]`` along the first axis, gathered in parallel."""
+    out = np.empty((order.shape[0],) + array.shape[1:], array.dtype)
+    row = math.prod(array.shape[1:])
+    _take_rows_kernel(array.reshape(array.shape[0], row), order, out.reshape(order.shape[0], row))
+    return out
+
+
+def _live_intersections(gids, tile_ranges, tiles_x, width, height, boxes):
+    """The intersections that can composite -- their pixel box reaches their tile -- and their box cells.
+
+    The bins give a Gaussian every tile its 3-sigma square touches (as the reference does); its pixel
+    box, bounded by its opacity as well, reaches fewer -- about 40% of a trained model's
+    intersections see no pixel of their tile. They composite nothing and have zero gradients, so the
+    kernels run on the rest alone: the same bits, without loading the dead ones' parameters.
+
+    Returns
+    -------
+    live_gids (L,) int64, live_ranges (T + 1,) int64
+        The live intersections' Gaussians and per-tile ranges (as ``TileBins``).
+    falloff_offsets (L + 1,) int64
+        Where each one's block of saved falloffs starts (the running sum of its box cells).
+    """
+    live_ranges = np.zeros(tile_ranges.shape[0], np.int64)
+    live_gids = np.empty(0, np.int64)
+    _live_kernel(gids, tile_ranges, tiles_x, width, height, boxes, live_ranges, live_gids, live_gids, False)
+    np.cumsum(live_ranges, out=live_ranges)
+    live_gids = np.empty(live_ranges[-1], np.int64)
+    falloff_offsets = np.zeros(live_gids.shape[0] + 1, np.int64)
+    _live_kernel(gids, tile_ranges, tiles_x, width, height, boxes, live_ranges, live_gids, falloff_offsets, True)
+    np.cumsum(falloff_offsets, out=falloff_offsets)
+    return live_gids, live_ranges, falloff_offsets
 
 
 #: Boxes at most this many columns wide (in the tile) are walked whole: the per-pixel tests reject
@@ -220,12 +309,14 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     Parameters
     ----------
     means2d (N, 2), conics (N, 3), opacities (N,), colors (N, C), x_opacities (N,), x_values (N, E)
-        Screen-space Gaussians in one float dtype (``x_`` = extra stream; ``E = 0`` without it).
+        Screen-space Gaussians in one float dtype (``x_`` = extra stream; ``E = 0`` without it),
+        packed: the ones ``gids`` names, in its first-seen order (:func:`_first_seen_order`).
     has_main, has_extra : bool
         Which streams to composite (``has_main=False``: the extra stream alone, for change-only
         training; the main outputs are then the background and 0).
     gids (I,) int64, tile_ranges (T + 1,) int64, tiles_x : int
-        The tile bins.
+        The tile bins' live intersections (:func:`_live_intersections`): each Gaussian's pixel box
+        reaches into its tile.
     pix_x (W,), pix_y (H,)
         Pixel-centre coordinates ``j + 0.5`` / ``i + 0.5`` in the dtype.
     background (C,) float64, consts (6,) dtype
@@ -235,7 +326,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         Boxes at most this wide are walked whole (:data:`SPAN_MIN_WIDTH`, :func:`_row_span`).
     falloff_offsets (I + 1,) int64, save_falloffs : bool, falloffs (falloff_offsets[-1],) dtype
         Where ``save_falloffs``, every ``exp(power)`` evaluated is stored in the block of its
-        intersection (cells of its tile box, :func:`_falloff_offsets_kernel`), so the backward reads
+        intersection (cells of its tile box, :func:`_live_intersections`), so the backward reads
         the same values instead of evaluating ``exp`` again (a third of the backward's time).
     image (H, W, C), alpha (H, W), x_image (H, W, E), x_alpha (H, W)
         Outputs in the dtype.
@@ -250,8 +341,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     n_tiles = tile_ranges.shape[0] - 1
     for tile in prange(n_tiles):
         start, end = tile_ranges[tile], tile_ranges[tile + 1]
-        tx0, ty0 = (tile % tiles_x) * TILE, (tile // tiles_x) * TILE
-        tw, th = min(TILE, width - tx0), min(TILE, height - ty0)
+        tx0, ty0, tw, th = _tile_origin(tile, tiles_x, width, height)
         n_pix = tw * th
         trans = np.ones(n_pix)
         x_trans = np.ones(n_pix)
@@ -273,8 +363,6 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             xo = x_opacities[g] if has_extra else o
-            if footprints[g, 0] < 0.0:
-                continue
             for ch in range(n_ch):
                 col[ch] = colors[g, ch]
             for ch in range(n_x):
@@ -381,8 +469,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
         for k in range(start, end):  # this tile's rows only: the buffer is reused between calls
             for d in range(grad_isect.shape[1]):
                 grad_isect[k, d] = 0.0
-        tx0, ty0 = (tile % tiles_x) * TILE, (tile // tiles_x) * TILE
-        tw, th = min(TILE, width - tx0), min(TILE, height - ty0)
+        tx0, ty0, tw, th = _tile_origin(tile, tiles_x, width, height)
         n_pix = tw * th
         trans = np.empty(n_pix)
         x_trans = np.ones(n_pix)
@@ -422,8 +509,6 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
             xo = x_opacities[g] if has_extra else o
-            if footprints[g, 0] < 0.0:
-                continue
             a64, b64, c64 = np.float64(a), np.float64(b), np.float64(c)
             g_mx = g_my = g_a = g_b = g_c = g_o = g_xo = 0.0
             g_col[:] = 0.0
@@ -556,13 +641,19 @@ class _Composite(torch.autograd.Function):
                   _np(background, torch.float64), _constants(npd))
         footprints = np.empty((means2d.shape[0], 5))
         boxes = np.empty((means2d.shape[0], 4), np.int64)
-        _footprints_kernel(arrays[0], arrays[1], arrays[2], arrays[4], has_extra, np.finfo(npd).eps, footprints, boxes)
-        gids = common[2]
-        falloff_offsets = np.zeros(gids.shape[0] + 1, np.int64)
+        _footprints_kernel(arrays[0], arrays[1], arrays[2], arrays[4], has_main, has_extra, np.finfo(npd).eps,
+                           footprints, boxes)
+        live_gids, live_ranges, falloff_offsets = _live_intersections(common[2], common[3], tiles_x, width, height,
+                                                                      boxes)
+        # The kernels read the Gaussians packed in the order the tiles first meet them: a tile's next
+        # Gaussian is then mostly near the last one in memory instead of anywhere in the model.
+        order, gids = _first_seen_order(live_gids, means2d.shape[0])
+        arrays = tuple(_take_rows(a, order) for a in arrays)
+        footprints, boxes = _take_rows(footprints, order), _take_rows(boxes, order)
+        common = (*common[:2], gids, live_ranges, *common[4:])
         save_falloffs = grad_enabled and any(ctx.needs_input_grad)  # (needs_input_grad ignores no_grad)
-        if save_falloffs:
-            _falloff_offsets_kernel(gids, common[3], tiles_x, width, height, footprints, boxes, falloff_offsets)
-            np.cumsum(falloff_offsets, out=falloff_offsets)
+        if not save_falloffs:
+            falloff_offsets[:] = 0
         falloffs = np.empty(falloff_offsets[-1], npd)
         common = (*common, footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH))
         n_ch, n_x = colors.shape[1], x_values.shape[1]
@@ -578,7 +669,7 @@ class _Composite(torch.autograd.Function):
             _forward_kernel(*arrays, *common, save_falloffs, falloffs, image, alpha, x_image, x_alpha,
                             t_end, x_t_end, n_stop, x_n_stop)
         ctx.arrays, ctx.common, ctx.state = arrays, common, (falloffs, t_end, x_t_end, n_stop, x_n_stop)
-        ctx.dtype = dtype
+        ctx.live_gids, ctx.n, ctx.dtype = live_gids, means2d.shape[0], dtype
         return tuple(torch.from_numpy(a) for a in (image, alpha, x_image, x_alpha))
 
     @staticmethod
@@ -592,14 +683,12 @@ class _Composite(torch.autograd.Function):
         for grad, shape in ((grad_image, (height, width, n_ch)), (grad_alpha, (height, width)),
                             (grad_x_image, (height, width, n_x)), (grad_x_alpha, (height, width))):
             upstream.append(np.zeros(shape) if grad is None else _np(grad, torch.float64))
-        gids = common[2]
-        grad_isect = _scratch("grad_isect", (gids.shape[0], _G_COLORS + n_ch + n_x))
+        grad_isect = _scratch("grad_isect", (common[2].shape[0], _G_COLORS + n_ch + n_x))
         geometry = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         with numba.parallel_chunksize(1):
             _backward_kernel(*arrays, *common, *state, *upstream, geometry, grad_isect)
-        n = arrays[0].shape[0]
-        grad_gauss = np.zeros((n, grad_isect.shape[1]))
-        _reduce_kernel(gids, grad_isect, grad_gauss)
+        grad_gauss = np.zeros((ctx.n, grad_isect.shape[1]))
+        _reduce_kernel(ctx.live_gids, grad_isect, grad_gauss)  # in the model's numbering
         grad = torch.from_numpy(grad_gauss).to(ctx.dtype)
         grad_background = None
         if ctx.needs_input_grad[4]:

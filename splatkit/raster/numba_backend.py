@@ -9,8 +9,8 @@ changes *how* they are evaluated:
   its footprint -- the ellipse where ``o·exp(power) >= 1/255`` and ``power >= -4.5``, solved
   row by row (:func:`_footprint`, once per Gaussian and call; :func:`_row_span`) and padded by the rounding error of
   ``power``, so the exact per-pixel tests still decide. Where gradients will be needed it stores
-  every ``exp(power)`` it evaluates, in one block per intersection (the cells of the Gaussian's
-  pixel box in the tile), for the backward. Per-pixel state (transmittance,
+  every ``exp(power)`` it evaluates (-1 where ``power`` is out of range), in one block per
+  intersection (the cells of the Gaussian's pixel box in the tile), for the backward. Per-pixel state (transmittance,
   accumulated colour, "done" flags) of both streams lives in small per-tile arrays; a tile stops
   as soon as every pixel of both streams has stopped. It keeps, per pixel, the final
   transmittance and the index of the Gaussian where the pixel stopped -- everything the
@@ -19,7 +19,8 @@ changes *how* they are evaluated:
   front from the final transmittance as 3DGS does (``T_i = T_{i+1} / (1 - α_i)``) with the
   colour "behind" each Gaussian accumulated on the way. It reads the forward's stored falloffs
   instead of evaluating ``exp`` again (the call was a third of its time; the values are the same
-  bits, and every pixel it visits the forward visited). The tile's upstream gradients are copied
+  bits, and every pixel it visits the forward visited), and the saved -1 tells it where the forward's
+  power test failed without computing the power again. The tile's upstream gradients are copied
   into one contiguous per-tile block first, and each Gaussian's colour gradients are summed in a
   small local vector that is written to its buffer row once (in the same order, so bit for bit
   the same sums): per-pixel read-modify-writes of the shared buffer, which the compiler cannot keep
@@ -325,9 +326,10 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     span_min_width : int
         Boxes at most this wide are walked whole (:data:`SPAN_MIN_WIDTH`, :func:`_row_span`).
     falloff_offsets (I + 1,) int64, save_falloffs : bool, falloffs (falloff_offsets[-1],) dtype
-        Where ``save_falloffs``, every ``exp(power)`` evaluated is stored in the block of its
-        intersection (cells of its tile box, :func:`_live_intersections`), so the backward reads
-        the same values instead of evaluating ``exp`` again (a third of the backward's time).
+        Where ``save_falloffs``, every ``exp(power)`` evaluated (-1 where ``power`` is out of range,
+        the backward's test) is stored in the block of its intersection (cells of its tile box,
+        :func:`_live_intersections`), so the backward reads the same values instead of evaluating
+        ``exp`` again (a third of the backward's time).
     image (H, W, C), alpha (H, W), x_image (H, W, E), x_alpha (H, W)
         Outputs in the dtype.
     t_end, x_t_end (H, W) float64; n_stop, x_n_stop (H, W) int32
@@ -381,6 +383,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                     dx = pix_x[tx0 + lx] - mx
                     power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
                     if power > 0 or power < power_min:
+                        if save_falloffs:
+                            falloffs[cell0 + ly * (bx1 - bx0) + lx] = -one  # outside: no falloff
                         continue
                     falloff = math.exp(power)
                     if save_falloffs:
@@ -459,8 +463,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
     """
     height, width = t_end.shape
     n_ch, n_x = colors.shape[1], x_values.shape[1]
-    half, power_min, alpha_max, alpha_min, one = (
-        consts[_HALF], consts[_POWER_MIN], consts[_ALPHA_MAX], consts[_ALPHA_MIN], consts[_ONE])
+    alpha_max, alpha_min, one = consts[_ALPHA_MAX], consts[_ALPHA_MIN], consts[_ONE]
     n_tiles = tile_ranges.shape[0] - 1
     for tile in prange(n_tiles):
         start, end = tile_ranges[tile], tile_ranges[tile + 1]
@@ -525,13 +528,12 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                     if not (main or extra):
                         continue
                     j = tx0 + lx
-                    # Recompute exactly as the forward did, so the same Gaussians are included; the
-                    # falloff the forward saved here (every pixel visited here was visited there).
-                    dx = pix_x[j] - mx
-                    power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
-                    if power > 0 or power < power_min:
-                        continue
+                    # The falloff the forward saved here (every pixel visited here was visited there),
+                    # negative where its power was out of range.
                     falloff = falloffs[cell0 + ly * (bx1 - bx0) + lx]
+                    if falloff < 0:
+                        continue
+                    dx = pix_x[j] - mx
                     g_falloff = 0.0
                     if main:
                         raw = o * falloff

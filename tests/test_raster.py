@@ -228,14 +228,18 @@ def test_view_geometry_refuses_what_it_was_not_projected_for():
         rasterize(g, cam, geometry=geometry, backend="torch")
 
 
-def test_view_geometries_project_each_key_once():
+def test_view_geometries_project_each_key_once(monkeypatch):
+    import splatkit.raster as raster
+
     g = random_scene(30, np.random.default_rng(9))
     near, wide = axis_camera(), axis_camera(width=40)
+    calls = []
+    monkeypatch.setattr(raster, "project_view", lambda *a, **k: calls.append(a[1].width) or project_view(*a, **k))
     geometries = ViewGeometries("torch")
     first = geometries.get("near", g, near)
-    assert geometries.get("near", g, near) is first and len(geometries) == 1
+    assert geometries.get("near", g, near) is first and calls == [48]
     other = geometries.get("wide", g, wide)
-    assert len(geometries) == 2 and other.width == 40
+    assert calls == [48, 40] and other.width == 40
     expected = project_view(g, near, backend="torch")
     assert torch.equal(first.bins.gaussian_ids, expected.bins.gaussian_ids)
     assert torch.equal(first.projected.means2d, expected.projected.means2d)

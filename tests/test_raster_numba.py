@@ -427,10 +427,24 @@ def _all_intersections(gids, tile_ranges, tiles_x, width, height, boxes):
     return gids, tile_ranges, np.cumsum(cells)
 
 
+def _render_change_stream(g, cam, rgb):
+    """Outputs and every parameter's gradient of a render with the change stream (``rgb=False``: it alone)."""
+    g = g.detach()
+    for t in g.tensors().values():
+        t.requires_grad_(True)
+    out = rasterize(g, cam, extra={"change": change_stream(g, cam)}, backend="numba", rgb=rgb)
+    terms = [out.extra["change"], out.extra_alpha["change"]] + ([out.rgb, out.alpha, out.depth] if rgb else [])
+    gen = torch.Generator().manual_seed(1)
+    sum((t * torch.randn(t.shape, generator=gen, dtype=t.dtype)).sum() for t in terms).backward()
+    return terms + [getattr(g, n).grad for n in PARAMS if getattr(g, n).grad is not None]
+
+
+@pytest.mark.parametrize("rgb", [True, False])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_dropping_dead_intersections_and_packing_change_no_bit(monkeypatch, dtype):
+def test_dropping_dead_intersections_and_packing_change_no_bit(monkeypatch, dtype, rgb):
     """The kernels on the live intersections of Gaussians packed in first-seen order give the same renders
-    and gradients, bit for bit, as on every intersection of the bins in the model's own order."""
+    and gradients, bit for bit, as on every intersection of the bins in the model's own order (with the
+    RGB stream, and the change stream alone, whose boxes its own opacities bound)."""
     g, cam = scene(n=400, width=70, height=45, seed=32, dtype=dtype)
     with torch.no_grad():
         g.opacity_logits[:20] = -7.0  # below 1/255: seen nowhere, binned anyway
@@ -450,11 +464,22 @@ def test_dropping_dead_intersections_and_packing_change_no_bit(monkeypatch, dtyp
             monkeypatch.setattr(numba_backend, "_first_seen_order", lambda gids, n: (np.arange(n), gids))
         else:
             monkeypatch.setattr(numba_backend, "_live_intersections", counting)
-        gg, out = render(g, cam, "numba")
-        random_loss(out).backward()
-        results.append([out.rgb, out.alpha, out.depth, *out.extra.values()] + [getattr(gg, n).grad for n in PARAMS])
+        results.append(_render_change_stream(g, cam, rgb))
     assert dropped and dropped[0] > 0
+    assert len(results[0]) == len(results[1]) >= 4
     for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("rgb", [True, False])
+def test_the_backward_reads_only_falloffs_the_forward_wrote(monkeypatch, rgb):
+    """A saved-falloff buffer that starts as NaN changes no bit: every cell the backward reads (a falloff
+    or the -1 of a power out of range) was written by the forward of the same call."""
+    g, cam = scene(n=400, width=70, height=45, seed=34, dtype=torch.float64)
+    clean = _render_change_stream(g, cam, rgb)
+    monkeypatch.setattr(numba_backend, "_falloff_buffer", lambda size, dtype: np.full(size, np.nan, dtype))
+    poisoned = _render_change_stream(g, cam, rgb)
+    for a, b in zip(clean, poisoned):
         assert torch.equal(a, b)
 
 

@@ -326,9 +326,6 @@ class ViewGeometries:
             self._views[key] = project_view(gaussians, camera, backend=self.backend)
         return self._views[key]
 
-    def __len__(self) -> int:
-        return len(self._views)
-
 
 def _project_and_bin(module, gaussians: Gaussians, viewmat, K, width: int, height: int) -> tuple[Projected, TileBins]:
     """A backend's projection and binning (its own kernels where it has them; they equal the reference's, tested)."""

@@ -18,9 +18,9 @@ changes *how* they are evaluated:
 * **Backward** (:func:`_backward_kernel`), again parallel over tiles, walks each tile back to
   front from the final transmittance as 3DGS does (``T_i = T_{i+1} / (1 - α_i)``) with the
   colour "behind" each Gaussian accumulated on the way. It reads the forward's stored falloffs
-  instead of evaluating ``exp`` again (the call was a third of its time; the values are the same
-  bits, and every pixel it visits the forward visited), and the saved -1 tells it where the forward's
-  power test failed without computing the power again. The tile's upstream gradients are copied
+  instead of evaluating ``exp`` again (a third of its time; the values are the same bits, and every
+  pixel it visits the forward visited), and a saved -1 tells it where the forward's power test
+  failed, without computing the power again. The tile's upstream gradients are copied
   into one contiguous per-tile block first, and each Gaussian's colour gradients are summed in a
   small local vector that is written to its buffer row once (in the same order, so bit for bit
   the same sums): per-pixel read-modify-writes of the shared buffer, which the compiler cannot keep
@@ -33,12 +33,12 @@ changes *how* they are evaluated:
   tile). Those are dropped before the kernels run -- they composite nothing and their gradients are
   0 -- and the Gaussians left are copied, in the order the tiles first meet them, into packed
   arrays, so a tile's next Gaussian is mostly near its last one in memory. Outputs and gradients are
-  the same bits as on the full bins in the model's order (tested); the backward is ~1.2x faster.
+  the same bits as on the full bins in the model's order (tested).
 * **Race-free gradients: per-intersection buffers.** A tile writes the gradient contributions of
   its Gaussians into the rows of an ``(intersections, D)`` buffer that belong to that tile (row
-  ``k`` is intersection ``bins.gaussian_ids[k]`` of exactly one tile), so no two threads ever
-  write the same memory and no atomics are needed. One serial pass (:func:`_reduce_kernel`, a few
-  ms) then sums the rows into per-Gaussian gradients in intersection order, so the result is
+  ``k`` is live intersection ``k``, of exactly one tile), so no two threads ever write the same
+  memory and no atomics are needed. One serial pass (:func:`_reduce_kernel`, a few ms) then sums
+  the rows into the model's per-Gaussian gradients in intersection order, so the result is
   deterministic and independent of the thread count and schedule (per-thread buffers would not
   be once tiles are handed out dynamically, and would cost ``threads x N x D``).
 * **Load balance**: tiles differ in cost by orders of magnitude (sky vs clutter), so the kernels
@@ -122,8 +122,8 @@ def _footprints_kernel(means2d, conics, opacities, x_opacities, has_main, has_ex
     and its pixel box into ``boxes`` (N, 4) int64: columns ``[x0, x1)``, rows ``[y0, y1)``.
 
     Bounded by the larger opacity of the streams that composite. Once per call, not once per
-    (Gaussian, tile) pair: a Gaussian touches about three tiles, and the forward and the backward
-    both read it.
+    (Gaussian, tile) pair: a Gaussian touches about three tiles; :func:`_live_intersections` reads
+    the boxes, the kernels the packed copies of both.
     """
     zero = opacities.dtype.type(0.0)
     for g in prange(conics.shape[0]):
@@ -242,8 +242,8 @@ def _live_intersections(gids, tile_ranges, tiles_x, width, height, boxes):
         Where each one's block of saved falloffs starts (the running sum of its box cells).
     """
     live_ranges = np.zeros(tile_ranges.shape[0], np.int64)
-    live_gids = np.empty(0, np.int64)
-    _live_kernel(gids, tile_ranges, tiles_x, width, height, boxes, live_ranges, live_gids, live_gids, False)
+    unused = np.empty(0, np.int64)  # the counting pass writes live_ranges alone
+    _live_kernel(gids, tile_ranges, tiles_x, width, height, boxes, live_ranges, unused, unused, False)
     np.cumsum(live_ranges, out=live_ranges)
     live_gids = np.empty(live_ranges[-1], np.int64)
     falloff_offsets = np.zeros(live_gids.shape[0] + 1, np.int64)
@@ -309,20 +309,20 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
 
     Parameters
     ----------
-    means2d (N, 2), conics (N, 3), opacities (N,), colors (N, C), x_opacities (N,), x_values (N, E)
+    means2d (M, 2), conics (M, 3), opacities (M,), colors (M, C), x_opacities (M,), x_values (M, E)
         Screen-space Gaussians in one float dtype (``x_`` = extra stream; ``E = 0`` without it),
-        packed: the ones ``gids`` names, in its first-seen order (:func:`_first_seen_order`).
+        packed: the M that ``gids`` names, in its first-seen order (:func:`_first_seen_order`).
     has_main, has_extra : bool
         Which streams to composite (``has_main=False``: the extra stream alone, for change-only
         training; the main outputs are then the background and 0).
     gids (I,) int64, tile_ranges (T + 1,) int64, tiles_x : int
-        The tile bins' live intersections (:func:`_live_intersections`): each Gaussian's pixel box
-        reaches into its tile.
+        The tile bins' live intersections (:func:`_live_intersections`: each Gaussian's pixel box
+        reaches into its tile), numbered as the packed arrays.
     pix_x (W,), pix_y (H,)
         Pixel-centre coordinates ``j + 0.5`` / ``i + 0.5`` in the dtype.
     background (C,) float64, consts (6,) dtype
-    footprints (N, 5) float64, boxes (N, 4) int64
-        :func:`_footprints_kernel` of the Gaussians.
+    footprints (M, 5) float64, boxes (M, 4) int64
+        :func:`_footprints_kernel` of the packed Gaussians.
     span_min_width : int
         Boxes at most this wide are walked whole (:data:`SPAN_MIN_WIDTH`, :func:`_row_span`).
     falloff_offsets (I + 1,) int64, save_falloffs : bool, falloffs (falloff_offsets[-1],) dtype
@@ -333,8 +333,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     image (H, W, C), alpha (H, W), x_image (H, W, E), x_alpha (H, W)
         Outputs in the dtype.
     t_end, x_t_end (H, W) float64; n_stop, x_n_stop (H, W) int32
-        Saved for the backward: final transmittance, and the tile-local index of the Gaussian at
-        which the pixel stopped (the tile's count when it never did).
+        Saved for the backward: final transmittance, and the index in the tile's live list of the
+        Gaussian at which the pixel stopped (the list's length when it never did).
     """
     height, width = alpha.shape
     n_ch, n_x = colors.shape[1], x_values.shape[1]
@@ -448,8 +448,8 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
 
     Each tile zeroes its own rows first, so the buffer may hold anything on entry (it is reused).
 
-    Row ``k`` receives the gradient of intersection ``k`` w.r.t. ``(mx, my, a, b, c, o, x_o,
-    colors..., x_values...)`` of Gaussian ``gids[k]``. Inputs as :func:`_forward_kernel`, plus its
+    Row ``k`` receives the gradient of live intersection ``k`` w.r.t. ``(mx, my, a, b, c, o, x_o,
+    colors..., x_values...)`` of packed Gaussian ``gids[k]``. Inputs as :func:`_forward_kernel`, plus its
     saved state and the float64 upstream gradients ``grad_*`` shaped like the outputs. ``geometry``
     False skips the ``(mx, my, a, b, c)`` columns (left 0): the fine-tune that trains only the change
     channels needs no gradient through the geometry, about a fifth of the work per pixel.
@@ -598,6 +598,11 @@ def _reduce_kernel(gids, grad_isect, grad_gauss):
             grad_gauss[g, d] += grad_isect[k, d]
 
 
+def _falloff_buffer(size: int, dtype: np.dtype) -> np.ndarray:
+    """The forward's saved-falloff buffer (contents undefined: the forward writes every cell the backward reads)."""
+    return np.empty(size, dtype)
+
+
 _SCRATCH = threading.local()
 
 
@@ -638,26 +643,25 @@ class _Composite(torch.autograd.Function):
             _np(means2d), _np(conics, dtype), _np(opacities, dtype), _np(colors, dtype),
             _np(x_opacities, dtype), _np(x_values, dtype),
         )
-        common = (has_main, has_extra, _np(gids, torch.int64), _np(tile_ranges, torch.int64), tiles_x,
-                  np.arange(width, dtype=npd) + npd.type(0.5), np.arange(height, dtype=npd) + npd.type(0.5),
-                  _np(background, torch.float64), _constants(npd))
+        bin_gids, bin_ranges = _np(gids, torch.int64), _np(tile_ranges, torch.int64)
+        pix_x, pix_y = np.arange(width, dtype=npd) + npd.type(0.5), np.arange(height, dtype=npd) + npd.type(0.5)
         footprints = np.empty((means2d.shape[0], 5))
         boxes = np.empty((means2d.shape[0], 4), np.int64)
         _footprints_kernel(arrays[0], arrays[1], arrays[2], arrays[4], has_main, has_extra, np.finfo(npd).eps,
                            footprints, boxes)
-        live_gids, live_ranges, falloff_offsets = _live_intersections(common[2], common[3], tiles_x, width, height,
+        live_gids, live_ranges, falloff_offsets = _live_intersections(bin_gids, bin_ranges, tiles_x, width, height,
                                                                       boxes)
         # The kernels read the Gaussians packed in the order the tiles first meet them: a tile's next
         # Gaussian is then mostly near the last one in memory instead of anywhere in the model.
-        order, gids = _first_seen_order(live_gids, means2d.shape[0])
+        order, local_gids = _first_seen_order(live_gids, means2d.shape[0])
         arrays = tuple(_take_rows(a, order) for a in arrays)
         footprints, boxes = _take_rows(footprints, order), _take_rows(boxes, order)
-        common = (*common[:2], gids, live_ranges, *common[4:])
         save_falloffs = grad_enabled and any(ctx.needs_input_grad)  # (needs_input_grad ignores no_grad)
         if not save_falloffs:
             falloff_offsets[:] = 0
-        falloffs = np.empty(falloff_offsets[-1], npd)
-        common = (*common, footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH))
+        falloffs = _falloff_buffer(falloff_offsets[-1], npd)
+        common = (has_main, has_extra, local_gids, live_ranges, tiles_x, pix_x, pix_y, _np(background, torch.float64),
+                  _constants(npd), footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH))
         n_ch, n_x = colors.shape[1], x_values.shape[1]
         image = np.empty((height, width, n_ch), npd)
         alpha = np.empty((height, width), npd)

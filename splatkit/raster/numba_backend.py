@@ -10,9 +10,9 @@ changes *how* they are evaluated:
   row by row (:func:`_footprint`, once per Gaussian and call; :func:`_row_span`) and padded by the rounding error of
   ``power``, so the exact per-pixel tests still decide. Where gradients will be needed it stores
   every ``exp(power)`` it evaluates (-1 where ``power`` is out of range), in one block per
-  intersection (the cells of the Gaussian's pixel box in the tile), for the backward. Per-pixel state (transmittance,
-  accumulated colour, "done" flags) of both streams lives in small per-tile arrays; a tile stops
-  as soon as every pixel of both streams has stopped. It keeps, per pixel, the final
+  intersection (the cells of the Gaussian's pixel box in the tile), for the backward. Per-pixel
+  state (transmittance, accumulated colour, "done" flags) of both streams lives in small per-tile
+  arrays; a tile stops as soon as every pixel of both streams has stopped. It keeps, per pixel, the final
   transmittance and the index of the Gaussian where the pixel stopped -- everything the
   backward needs; nothing of size (pixels x Gaussians).
 * **Backward** (:func:`_backward_kernel`), again parallel over tiles, walks each tile back to
@@ -207,23 +207,6 @@ def _first_seen_order(gids, n):
             m += 1
         local[k] = rank[g]
     return order[:m], local
-
-
-@njit(parallel=True, **_JIT)
-def _take_rows_kernel(src, order, out):
-    """``out[r] = src[order[r]]`` for 2-D ``src`` and ``out``."""
-    for r in prange(order.shape[0]):
-        g = order[r]
-        for d in range(src.shape[1]):
-            out[r, d] = src[g, d]
-
-
-def _take_rows(array: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """``array[order]`` along the first axis, gathered in parallel."""
-    out = np.empty((order.shape[0],) + array.shape[1:], array.dtype)
-    row = math.prod(array.shape[1:])
-    _take_rows_kernel(array.reshape(array.shape[0], row), order, out.reshape(order.shape[0], row))
-    return out
 
 
 def _live_intersections(gids, tile_ranges, tiles_x, width, height, boxes):
@@ -654,8 +637,8 @@ class _Composite(torch.autograd.Function):
         # The kernels read the Gaussians packed in the order the tiles first meet them: a tile's next
         # Gaussian is then mostly near the last one in memory instead of anywhere in the model.
         order, local_gids = _first_seen_order(live_gids, means2d.shape[0])
-        arrays = tuple(_take_rows(a, order) for a in arrays)
-        footprints, boxes = _take_rows(footprints, order), _take_rows(boxes, order)
+        arrays = tuple(np.take(a, order, axis=0) for a in arrays)
+        footprints, boxes = np.take(footprints, order, axis=0), np.take(boxes, order, axis=0)
         save_falloffs = grad_enabled and any(ctx.needs_input_grad)  # (needs_input_grad ignores no_grad)
         if not save_falloffs:
             falloff_offsets[:] = 0

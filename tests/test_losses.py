@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import kornia
+import numpy as np
 import pytest
 import torch
 
@@ -113,3 +114,23 @@ def test_numba_ssim_alternating_image_shapes_keep_their_own_buffers():
         value.backward()
         torch.testing.assert_close(value, ssim(x, y, implementation="torch"), rtol=0, atol=1e-13)
         torch.testing.assert_close(xb.grad, xa.grad, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("n, transpose", [(240, False), (240, True), (7, False), (12, True), (6, False)])
+def test_numba_blur_pass_interior_shift_equals_the_band_table(n, transpose):
+    from splatkit.ssim_numba import _band_row, band_shift, band_table
+
+    index, weight = band_table(n, transpose)
+    lo, hi = band_shift(index, weight)
+    assert 0 <= lo <= hi <= n
+    if n >= 240:
+        assert hi - lo > n // 2  # a large image is mostly interior
+    row = np.random.default_rng(n).random(n)
+    shifted, tabled = np.empty(n), np.empty(n)
+    _band_row(row, index, weight, lo, hi, shifted)
+    _band_row(row, index, weight, 0, 0, tabled)  # every row from the table
+    dense = np.zeros((n, n))
+    for j in range(n):
+        np.add.at(dense[j], index[j], weight[j])
+    assert np.array_equal(shifted, tabled)  # same products, same order: same bits
+    np.testing.assert_allclose(shifted, dense @ row, rtol=1e-12, atol=1e-15)

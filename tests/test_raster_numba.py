@@ -317,8 +317,16 @@ def test_fused_projection_and_sh_match_torch_autograd_float64(degree):
             col = eval_sh(degree, torch.cat([ts["sh_dc"][:, None], ts["sh_rest"]], 1),
                           view_directions(ts["means"], center))
         gen = torch.Generator().manual_seed(7)
-        loss = sum((t * torch.randn(t.shape, generator=gen, dtype=t.dtype)).sum()
-                   for t in (p.means2d, p.conics, p.depths, col))
+        # Rows 0, 3, 6, ... get no upstream gradient (not rendered: the backward kernels skip them);
+        # rows 1, 4, 7, ... none into their colour and depth, rows 2, 5, 8, ... none into one colour
+        # channel and the mean (those two are still computed).
+        rows = torch.arange(300)[:, None] % 3
+        weights = {"means2d": rows.ne(0).expand(-1, 2) & torch.tensor([[True, False]]).logical_or(rows.ne(2)),
+                   "conics": rows.ne(0).expand(-1, 3), "depths": rows.eq(2)[:, 0],
+                   "col": rows.eq(2) & torch.tensor([[False, True, True]])}
+        outputs = {"means2d": p.means2d, "conics": p.conics, "depths": p.depths, "col": col}
+        loss = sum((t * torch.randn(t.shape, generator=gen, dtype=t.dtype) * weights[k]).sum()
+                   for k, t in outputs.items())
         loss.backward()
         results.append((p, col, {k: ts[k].grad for k in ("means", "log_scales", "quats", "sh_dc", "sh_rest")}))
     (pr, cr, gr), (pn, cn, gn) = results
@@ -327,6 +335,9 @@ def test_fused_projection_and_sh_match_torch_autograd_float64(degree):
         torch.testing.assert_close(b, a, rtol=1e-10, atol=1e-10)
     for name in gr:
         torch.testing.assert_close(gn[name], gr[name], rtol=1e-8, atol=1e-10, msg=name)
+    for name in ("means", "log_scales", "quats", "sh_dc", "sh_rest"):
+        assert not gn[name][0::3].any(), name  # skipped rows: exact zeros
+    assert not gn["sh_dc"][1::3].any() and gn["means"][1::3].abs().sum() > 0 and gn["sh_dc"][2::3].abs().sum() > 0
 
 
 def test_fused_projection_gradcheck():

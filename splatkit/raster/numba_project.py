@@ -7,7 +7,10 @@ The numba backend exports both, so the front door uses them on the CPU. The torc
 stay the readable reference: these compute the same
 formulas, one Gaussian per loop iteration (``prange``), in float64 internally, cast to the inputs'
 dtype; the backward recomputes the forward's intermediates instead of saving them. Each Gaussian
-writes only its own rows, so the kernels are race-free and deterministic.
+writes only its own rows, so the kernels are race-free and deterministic. A Gaussian whose upstream
+gradient is zero (one the view does not render: 15-50% of a trained PASLCD-like model per view) gets
+zero gradient rows without its intermediates being recomputed; the values are the full computation's
+(zeros either way; only the sign of a zero can differ).
 
 Why: in torch the projection and the SH are ~60 elementwise ops forward and ~150 backward on
 N-vectors plus batched 3x3 matrix products -- at 30k-80k Gaussians that was 40-70 ms of a step,
@@ -115,10 +118,32 @@ def _project_fwd(means, quats, scales, view, k, lims, width, height, means2d, co
         radii[i] = np.int32(rad) if (ok and on) else 0
 
 
+@njit(**_JIT)
+def _zero_row(out, i):
+    """Row ``i`` of a C-contiguous array (any shape after the first axis) to zero."""
+    flat = out[i].reshape(-1)
+    for j in range(flat.shape[0]):
+        flat[j] = 0.0
+
+
+@njit(**_JIT)
+def _all_zero(values):
+    """Whether every entry of a 1-D array is zero."""
+    for v in values:
+        if v != 0.0:
+            return False
+    return True
+
+
 @njit(parallel=True, **_JIT)
 def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_means, g_quats, g_scales):
     fx, fy = k[0, 0], k[1, 1]
     for i in prange(means.shape[0]):
+        if g_dep[i] == 0.0 and _all_zero(g_m2d[i]) and _all_zero(g_con[i]):  # not rendered: skip (module docstring)
+            _zero_row(g_means, i)
+            _zero_row(g_quats, i)
+            _zero_row(g_scales, i)
+            continue
         px, py, _, zs, in_front, ux, uy, tx, ty, tt, q, rr, ss, mm, uu, a, b, c = _geometry(
             means, quats, scales, i, view, k, lims)
         t00, t01, t02, t10, t11, t12 = tt
@@ -333,6 +358,11 @@ def _sh_bwd(degree, means, center, dc, rest, g_out, g_means, g_dc, g_rest):
       basis = np.empty(16)
       d = np.empty((16, 3))
       for i in range(task * _CHUNK, min(count, (task + 1) * _CHUNK)):
+        if _all_zero(g_out[i]):  # not rendered: skip (module docstring)
+            _zero_row(g_means, i)
+            _zero_row(g_dc, i)
+            _zero_row(g_rest, i)
+            continue
         x, y, z, n = _direction(means, center, i)
         _basis(degree, x, y, z, basis, d)
         gdx = gdy = gdz = 0.0

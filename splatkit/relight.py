@@ -38,12 +38,18 @@ import torch
 from splatkit.cameras import Camera
 from splatkit.gaussians import SH_C0, Gaussians
 from splatkit.raster import ViewGeometries, rasterize
+from splatkit.train import torch_threads
 
 RelightMode = Literal["none", "affine", "gain", "sh"]
 #: The modes of :func:`relight_renders` (see the module docstring).
 RELIGHT_MODES: tuple[str, ...] = ("none", "affine", "gain", "sh")
 #: Neighbours per Gaussian of the smoothness term.
 NEIGHBOURS = 8
+#: Torch threads of the fit on the CPU. The per-image affine's gradient sums over every pixel, and
+#: torch splits a sum that long over its threads, so on the machine's own thread count the rounding,
+#: the relit renders and with them the candidate masks would follow the core count. Two is the count
+#: the synthetic suite's results were measured with.
+FIT_TORCH_THREADS = 2
 
 
 @dataclass(frozen=True)
@@ -221,28 +227,29 @@ def relight(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, config:
         groups.append({"params": [params], "lr": config.lr_gain})
     adam = torch.optim.Adam(groups, eps=1e-15)
     pairs = neighbour_pairs(base.means) if params is not None and config.smoothness > 0 else None
-    rng = np.random.default_rng(config.seed)
-    order: list[int] = []
-    losses = []
+    losses: list[float] = []
     from tqdm.auto import tqdm
 
     geometries = ViewGeometries(backend)  # the geometry is frozen: each camera's projection and bins once
-    for step in tqdm(range(config.iterations), desc="relight", disable=not progress, leave=False):
-        if not order:
-            order = list(rng.permutation(len(cameras)))
-        b = order.pop()
-        out = rasterize(_model(base, params, config), cameras[b], backend=backend, check_finite=False,
-                        geometry=geometries.get(b, base, cameras[b]))
-        assert out.rgb is not None  # rendered with rgb=True
-        loss = cauchy_loss(apply_affine(out.rgb, affine[b]), targets[b], config.scale)
-        if pairs is not None:
-            assert params is not None  # pairs exist only with per-Gaussian parameters
-            loss = loss + config.smoothness * total_variation(params, pairs)
-        loss.backward()
-        adam.step()
-        adam.zero_grad(set_to_none=True)
-        if step % 10 == 0:
-            losses.append(float(loss.detach()))
+    rng = np.random.default_rng(config.seed)
+    order: list[int] = []
+    with torch_threads(FIT_TORCH_THREADS if device.type == "cpu" else None):
+        for step in tqdm(range(config.iterations), desc="relight", disable=not progress, leave=False):
+            if not order:
+                order = list(rng.permutation(len(cameras)))
+            b = order.pop()
+            out = rasterize(_model(base, params, config), cameras[b], backend=backend, check_finite=False,
+                            geometry=geometries.get(b, base, cameras[b]))
+            assert out.rgb is not None  # rendered with rgb=True
+            loss = cauchy_loss(apply_affine(out.rgb, affine[b]), targets[b], config.scale)
+            if pairs is not None:
+                assert params is not None  # pairs exist only with per-Gaussian parameters
+                loss = loss + config.smoothness * total_variation(params, pairs)
+            loss.backward()
+            adam.step()
+            adam.zero_grad(set_to_none=True)
+            if step % 10 == 0:
+                losses.append(float(loss.detach()))
     with torch.no_grad():
         relit = _model(base, params, config).detach()
     return Relit(relit, affine.detach(), losses)

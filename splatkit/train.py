@@ -240,8 +240,13 @@ _FUSED_ADAM = _probe_fused_adam()
 
 
 @contextmanager
-def _torch_threads(n: int | None):
-    """Run with ``n`` torch intra-op threads (unchanged for None), restoring the count afterwards."""
+def torch_threads(n: int | None):
+    """Run with ``n`` torch intra-op threads (unchanged for None), restoring the count afterwards.
+
+    A torch reduction large enough to be split over threads rounds differently on another thread
+    count, so a loop of small torch ops that should give every machine the same result runs on a
+    fixed count (training: :func:`_training_threads`; the relighting fit: ``splatkit.relight``).
+    """
     before = torch.get_num_threads()
     if n is not None and n != before:
         torch.set_num_threads(n)
@@ -316,7 +321,7 @@ def fit(
         load_gsplat()  # fail before the first step, not in it
     gaussians.check_finite()  # once: the steps skip the rasterizer's per-call check
     home = gaussians.device
-    with _torch_threads(_training_threads(config.backend, device)):
+    with torch_threads(_training_threads(config.backend, device)):
         result = _fit(gaussians.to(device), [v.to(device) for v in views], config, extent=extent,
                       progress=progress, callback=callback)
     result.gaussians = result.gaussians.to(home)

@@ -180,3 +180,25 @@ def test_the_fit_projects_each_camera_once_with_the_same_result(scene, monkeypat
     monkeypatch.setattr(raster.ViewGeometries, "get", lambda *a: None)  # project at every step
     fresh = relight(g, cams, photos, config, backend="numba")
     assert torch.equal(cached.gaussians.sh_dc, fresh.gaussians.sh_dc) and torch.equal(cached.affine, fresh.affine)
+
+
+def test_the_fit_gives_the_same_result_on_any_torch_thread_count(scene):
+    """The per-image affine's gradient reduces over every pixel; at 240x135 that split over torch's
+    threads would round differently on another machine's core count."""
+    colors, shadow, recolor, _ = scene
+    g = _plane(colors)
+    cameras = [Camera.look_at(e, (0, 0, 0), up=(0, 1, 0), width=240, height=135, fov_x_deg=50)
+               for e in [(0.3, 0.1, 2.2), (-0.3, 0.0, 2.1)]]
+    photos = np.clip(_render(g, cameras) * np.array([1.1, 0.9, 0.8], np.float32), 0, 1)
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            results.append(relight(g, cameras, photos, RelightConfig(iterations=6), backend="numba"))
+    finally:
+        torch.set_num_threads(before)
+    one, two = results
+    assert torch.equal(one.affine, two.affine)
+    assert torch.equal(one.gaussians.sh_dc, two.gaussians.sh_dc)
+    assert torch.get_num_threads() == before

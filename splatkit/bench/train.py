@@ -126,7 +126,7 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
 
     threads = train._training_threads(cfg.backend, g.device)
     times: dict[str, list[float]] = {}
-    with train._torch_threads(threads):
+    with train.torch_threads(threads):
         opt = train.Optimiser(g, cfg, extent)
         stats = DensifyStats(len(g))
         bg = torch.tensor(cfg.background)

@@ -217,7 +217,7 @@ def _combine_across(back_down, index, weight, lo, hi, x, y, scale, grad):
 
 
 _SCRATCH = threading.local()
-_MAX_SCRATCH = 36  # six buffers per image shape
+_MAX_SCRATCH = 36  # three buffers per image shape: twelve shapes
 
 
 def _scratch(name: str, shape: tuple[int, ...]) -> np.ndarray:

@@ -214,18 +214,32 @@ class EfficientNetLite0Extractor(_LazyModel):
         state = torch.load(self.weights, map_location="cpu", weights_only=True)
         model.load_state_dict(state)  # strict: a partial load would mean partly random weights
         model._blocks = model._blocks[: self.block + 1]  # later blocks never reach the output
+        for module in model.modules():
+            if isinstance(module, torch.nn.ReLU6):
+                module.inplace = True  # each one clamps a fresh batch-norm output: no copy needed
         return model.eval().to(self.device)
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) in [0, 1] -> (B, 112, g, g) float32, g = ceil(input_size / 16) (33 at 518)."""
-        model: Any = self.model  # submodules and config are dynamic attributes
+        """(B, 3, H, W) in [0, 1] -> (B, 112, g, g) float32, g = ceil(input_size / 16) (33 at 518).
+
+        On the CPU the images go through the network one at a time: a batch's activations at 518x518
+        (tens of MB per image per layer) overflow the caches, and one at a time is ~1.5x faster on
+        two cores. In eval mode the features are the same bits either way (tested).
+        """
         x = resize_for_network(images.to(self.device), self.input_size)
         x = (x * 255.0 - 127.0) / 128.0
         with torch.inference_mode():
-            x = model._swish(model._bn0(model._conv_stem(x)))
-            for blk in model._blocks:
-                x = blk(x)  # eval mode: drop-connect is off, so no rate is needed
-        return x.float()
+            if x.device.type == "cpu" and len(x) > 1:
+                return torch.cat([self._network(one) for one in x.split(1)]).float()
+            return self._network(x).float()
+
+    def _network(self, x: torch.Tensor) -> torch.Tensor:
+        """Stem and blocks ``0..block`` of the network on a scaled (B, 3, S, S) input."""
+        model: Any = self.model  # submodules and config are dynamic attributes
+        x = model._swish(model._bn0(model._conv_stem(x)))
+        for blk in model._blocks:
+            x = blk(x)  # eval mode: drop-connect is off, so no rate is needed
+        return x
 
 
 # --------------------------------------------------------------------------------------------------

@@ -25,6 +25,9 @@ import torch
 from splatkit.errors import InputError, MissingInputError
 from splatkit.io import atomic_output
 from splatkit.ply_checks import PLY_FIX, ply_columns, ply_indexed, ply_vertices
+from splatkit.vector_math import initialise_on_one_thread
+
+initialise_on_one_thread()  # before any multi-threaded torch exp: see splatkit.vector_math
 
 SH_C0 = 0.28209479177387814
 

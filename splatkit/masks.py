@@ -248,6 +248,34 @@ def _to_batch_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(images, dtype=np.float32)).permute(0, 3, 1, 2)
 
 
+def image_features(images: np.ndarray, extractor: FeatureExtractor, batch_size: int = 4) -> torch.Tensor:
+    """Dense features of ``B`` images, ``batch_size`` per extractor call.
+
+    Parameters
+    ----------
+    images : np.ndarray
+        (B, H, W, 3) float in [0, 1].
+    extractor : FeatureExtractor
+    batch_size : int
+        Images per extractor call (the extractors run in eval mode: an image's features do not
+        depend on its batch mates).
+
+    Returns
+    -------
+    torch.Tensor
+        (B, d, h, w) float32.
+    """
+    images = np.asarray(images, dtype=np.float32)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images must be (B, H, W, 3); got {images.shape}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1; got {batch_size}")
+    if len(images) == 0:
+        return torch.zeros(0)
+    return torch.cat([extractor(_to_batch_tensor(images[start:start + batch_size]))
+                      for start in range(0, len(images), batch_size)])
+
+
 def candidate_masks(
     rendered: np.ndarray,
     real: np.ndarray,
@@ -255,6 +283,7 @@ def candidate_masks(
     *,
     seed: int = 0,
     batch_size: int = 4,
+    real_features: torch.Tensor | None = None,
 ) -> CandidateMasks:
     """Feature-aware, structure-aware and combined masks for ``B`` pose-aligned pairs.
 
@@ -269,7 +298,10 @@ def candidate_masks(
     seed : int
         View ``k`` blurs with seed ``seed + k`` (reproducible, different per view).
     batch_size : int
-        Image pairs per extractor call (each call sees ``2 * batch_size`` images).
+        Images per extractor call.
+    real_features : torch.Tensor, optional
+        (B, d, h, w) ``image_features(real, extractor)``, when the caller already has them (the
+        same photos compared with two renders); computed here otherwise.
 
     Returns
     -------
@@ -282,14 +314,15 @@ def candidate_masks(
             f"rendered and real must both be (B, H, W, 3); got {rendered.shape} and {real.shape}"
         )
     n, h, w, _ = rendered.shape
+    if real_features is None:
+        real_features = image_features(real, extractor, batch_size)
+    elif len(real_features) != n:
+        raise ValueError(f"real_features has {len(real_features)} feature maps for {n} image pairs")
     diffs = []
     for start in range(0, n, batch_size):
         stop = min(start + batch_size, n)
-        # Both images of each pair in one call: half the calls, and eval mode (no batch statistics)
-        # keeps a view's features independent of what it is batched with.
-        feats = extractor(_to_batch_tensor(np.concatenate([rendered[start:stop], real[start:stop]])))
-        k = stop - start
-        diffs.append(feature_difference_batch(feats[:k], feats[k:], (h, w)))
+        feats = extractor(_to_batch_tensor(rendered[start:stop]))
+        diffs.append(feature_difference_batch(feats, real_features[start:stop], (h, w)))
     d = np.concatenate(diffs) if diffs else np.zeros((0, h, w), np.float32)
     m_f = _cut_below(d)
     m_s = np.stack([structure_mask(rendered[i], real[i], seed=seed + i) for i in range(n)]) if n else d.copy()

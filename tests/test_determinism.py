@@ -10,6 +10,8 @@ count, which moves its features by ~1e-5 and the maps by ~1e-6 (see ``docs/RELIA
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numba
 import numpy as np
@@ -67,3 +69,22 @@ def test_outputs_are_identical_across_runs_and_thread_counts(tiny_suite, tmp_pat
         with np.load(one / "cache" / name) as a, np.load(two / "cache" / name) as b:
             for key in a.files:
                 np.testing.assert_allclose(a[key], b[key], rtol=0, atol=MAP_TOLERANCE, err_msg=f"{name}:{key}")
+
+
+#: Fresh processes of the first-call check (without splatkit.vector_math's call about 3 in 100 go wrong).
+FRESH_PROCESSES = 12
+
+_FIRST_CALL = """
+import torch
+import splatkit.gaussians  # noqa: F401  # its import makes torch's first vector-maths calls on one thread
+torch.set_num_threads(2)
+log_scales = torch.linspace(-9.0, 0.1, 100_000)  # two threads' worth of elements
+first, second = torch.exp(log_scales), torch.exp(log_scales)
+print(int(torch.equal(first, second)))
+"""
+
+
+def test_the_first_multithreaded_exp_of_a_fresh_process_equals_the_next():
+    results = [subprocess.run([sys.executable, "-c", _FIRST_CALL], capture_output=True, text=True, check=True,
+                              timeout=120).stdout.strip() for _ in range(FRESH_PROCESSES)]
+    assert results == ["1"] * FRESH_PROCESSES

@@ -7,7 +7,7 @@ import pytest
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
-from splatkit.features import available_extractors, get_extractor
+from splatkit.features import available_extractors, get_extractor, resize_for_network
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,15 @@ def test_efficientnet_grid_and_pretrained_weights(lite0):
     assert torch.equal(lite0.model._blocks[10]._project_conv.weight, state["_blocks.10._project_conv.weight"])
     assert lite0.model is lite0.model  # loaded once, cached in the object
     # eval mode: a view's features do not depend on its batch mates
-    assert torch.allclose(lite0(images[:1]), f[:1], atol=1e-5)
+    assert torch.equal(lite0(images[:1]), f[:1])
+
+
+def test_efficientnet_on_the_cpu_one_image_at_a_time_gives_the_batched_bits(lite0):
+    images = torch.rand(3, 3, 68, 120)
+    x = (resize_for_network(images, lite0.input_size) * 255.0 - 127.0) / 128.0
+    with torch.inference_mode():
+        batched = lite0._network(x)  # the whole batch through the network at once
+    assert torch.equal(lite0(images), batched)
 
 
 def test_efficientnet_missing_weights(tmp_path):

@@ -13,6 +13,7 @@ from splatkit.masks import (
     feature_difference,
     feature_mask,
     gaussian_blur3,
+    image_features,
     load_external_masks,
     read_mask,
     resize_nearest,
@@ -109,7 +110,7 @@ def test_candidate_masks_batches_and_combination():
     real[1] = with_patch(ref[1])
     ext = StubExtractor()
     cm = candidate_masks(ref, real, ext, seed=5, batch_size=2)
-    assert ext.calls == 2  # 3 pairs in batches of 2
+    assert ext.calls == 4  # 3 renders and 3 photos in batches of 2
     for arr in (cm.feature_diff, cm.feature, cm.structure, cm.combined):
         assert arr.shape == (3, H, W) and arr.dtype == np.float32
     assert not cm.feature[[0, 2]].any() and not cm.structure[[0, 2]].any()
@@ -123,6 +124,22 @@ def test_candidate_masks_batches_and_combination():
     # per-view seeds: view k uses seed + k, so one view alone reproduces its batched mask
     alone = candidate_masks(ref[1:2], real[1:2], ext, seed=6)
     assert np.array_equal(alone.structure[0], cm.structure[1])
+
+
+def test_candidate_masks_reuse_the_photos_features():
+    ref = np.stack([textured(i) for i in range(3)])
+    real = ref.copy()
+    real[1] = with_patch(ref[1])
+    ext = StubExtractor()
+    fresh = candidate_masks(ref, real, ext, seed=5)
+    photos = image_features(real, ext)
+    ext.calls = 0
+    reused = candidate_masks(ref, real, ext, seed=5, real_features=photos)
+    assert ext.calls == 1  # the renders alone
+    for kind in ("feature_diff", "feature", "structure", "combined"):
+        assert np.array_equal(getattr(reused, kind), getattr(fresh, kind))
+    with pytest.raises(ValueError, match="real_features has 2 feature maps for 3 image pairs"):
+        candidate_masks(ref, real, ext, real_features=photos[:2])
 
 
 def test_candidate_masks_shape_errors():

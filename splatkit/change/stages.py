@@ -28,7 +28,7 @@ from splatkit.datasets.paslcd import Instance, View
 from splatkit.errors import InputError
 from splatkit.eval import THRESHOLD
 from splatkit.gaussians import Gaussians
-from splatkit.masks import CandidateMasks, candidate_masks, load_external_masks
+from splatkit.masks import CandidateMasks, candidate_masks, image_features, load_external_masks
 from splatkit.raster import change_stream, rasterize
 from splatkit.train import TrainView, fit
 
@@ -121,9 +121,14 @@ def config_extractor(config: DetectConfig):
     return get_extractor(config.features, weights=config.weights, input_size=config.feature_size)
 
 
-def compare(rendered: np.ndarray, real: np.ndarray, config: DetectConfig, extractor=None) -> CandidateMasks:
-    """Candidate masks of pose-aligned (rendered, real) image pairs, (B, H, W, 3) each."""
-    return candidate_masks(rendered, real, extractor or config_extractor(config), seed=config.seed)
+def compare(rendered: np.ndarray, real: np.ndarray, config: DetectConfig, extractor=None,
+            real_features=None) -> CandidateMasks:
+    """Candidate masks of pose-aligned (rendered, real) image pairs, (B, H, W, 3) each.
+
+    ``real_features``: the photos' ``image_features``, when they are compared with a second render.
+    """
+    return candidate_masks(rendered, real, extractor or config_extractor(config), seed=config.seed,
+                           real_features=real_features)
 
 
 def inference_candidates(g_ref: Gaussians, instance: Instance, config: DetectConfig, extractor=None):
@@ -138,11 +143,13 @@ def inference_candidates(g_ref: Gaussians, instance: Instance, config: DetectCon
     cameras = [v.camera for v in instance.inference]
     rendered, alpha, _ = render_views(g_ref, cameras, backend=config.backend, device=config.device)
     real = _stack_images(instance.inference)
-    masks = compare(rendered, real, config, extractor)
+    extractor = extractor or config_extractor(config)
+    real_features = image_features(real, extractor)
+    masks = compare(rendered, real, config, extractor, real_features)
     if config.relight != "none":
         # The Feature Difference baseline stays the paper's: the plain render against the photo.
         relit = _relit(g_ref, cameras, real, config)
-        masks = replace(compare(relit, real, config, extractor), feature_diff=masks.feature_diff)
+        masks = replace(compare(relit, real, config, extractor, real_features), feature_diff=masks.feature_diff)
     return rendered, alpha, masks
 
 

@@ -36,12 +36,22 @@ def test_efficientnet_grid_and_pretrained_weights(lite0):
     assert torch.equal(lite0(images[:1]), f[:1])
 
 
-def test_efficientnet_on_the_cpu_one_image_at_a_time_gives_the_batched_bits(lite0):
+def test_efficientnet_gives_the_bits_of_the_packaged_network_run_on_the_whole_batch(lite0):
+    from efficientnet_lite_pytorch import EfficientNet
+    from efficientnet_lite_pytorch.utils import get_model_params
+
+    # The package's network as it ships (out-of-place ReLU6, zero-padded copies), the batch at once.
+    blocks_args, global_params = get_model_params("efficientnet-lite0", {"image_size": lite0.input_size})
+    packaged = EfficientNet(blocks_args, global_params)
+    packaged.load_state_dict(torch.load(lite0.weights, map_location="cpu", weights_only=True))
+    packaged.eval()
     images = torch.rand(3, 3, 68, 120)
     x = (resize_for_network(images, lite0.input_size) * 255.0 - 127.0) / 128.0
     with torch.inference_mode():
-        batched = lite0._network(x)  # the whole batch through the network at once
-    assert torch.equal(lite0(images), batched)
+        expected = packaged._swish(packaged._bn0(packaged._conv_stem(x)))
+        for blk in packaged._blocks[: lite0.block + 1]:
+            expected = blk(expected)
+    assert torch.equal(lite0(images), expected)
 
 
 def test_efficientnet_missing_weights(tmp_path):

@@ -88,6 +88,26 @@ def test_a_stopped_benchmark_keeps_the_runs_that_finished(bench, tiny_suite, tmp
     assert "**Partial:**" in (tmp_path / "detect.md").read_text()
 
 
+def test_the_json_names_the_commit_that_ran_not_one_made_during_the_benchmark(bench, tiny_suite, tmp_path,
+                                                                               monkeypatch):
+    import splatkit.bench.detect as detect_module
+    import splatkit.provenance as provenance_module
+
+    _, _, data = bench
+    finished = {k: v for k, v in data["results"][0].items() if k != "code"}
+    states = iter([{"git_commit": "a" * 40, "git_dirty": False}])
+    later = {"git_commit": "b" * 40, "git_dirty": True}  # a commit and an edit while the runs go on
+    monkeypatch.setattr(provenance_module, "git_state", lambda: next(states, later))
+    monkeypatch.setattr(detect_module, "measure_instance", lambda instance_dir, run_dir, config: finished)
+    instance = tiny_suite / "Tiny" / "Instance_1"
+    bench_detect([instance, instance], tmp_path / "runs", DetectConfig(ref_iterations=1),
+                 json_path=tmp_path / "detect.json")
+    saved = json.loads((tmp_path / "detect.json").read_text())
+    assert (saved["git_commit"], saved["git_dirty"]) == ("a" * 40, False)
+    assert (saved["provenance"]["git_commit"], saved["provenance"]["git_dirty"]) == ("a" * 40, False)
+    assert "Commit aaaaaaaaaaaa;" in (tmp_path / "detect.md").read_text()
+
+
 def test_missing_instance_is_named(tmp_path):
     with pytest.raises(MissingInputError, match="nope"):
         bench_detect([tmp_path / "nope"], tmp_path / "runs", DetectConfig(ref_iterations=1))

@@ -80,13 +80,16 @@ def bench_detect(instances: Sequence[str | os.PathLike], out: str | os.PathLike,
     if missing:
         raise MissingInputError(f"bench detect: instance folder(s) not found: {', '.join(missing)} "
                                 "(generate the synthetic suite with `splatkit synth --out datasets/synth-paslcd`)")
+    from splatkit.provenance import git_state
+
     out = Path(out)
     n_runs = len(dirs) * (1 if baseline is None else 2)
+    code = git_state()  # the code that runs: a commit made while the benchmark runs is not it
 
     def record(rows: list[dict], compared: dict[str, Any] | None) -> None:
         if json_path is not None:
             table = pd.DataFrame([flat_row(r) for r in rows])
-            _write(Path(json_path), rows, table, config, compared, complete=len(rows) == n_runs)
+            _write(Path(json_path), rows, table, config, code, compared, complete=len(rows) == n_runs)
 
     if baseline is None:
         rows: list[dict] = []
@@ -251,12 +254,13 @@ def speed_ratios(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConfig,
+def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConfig, code: dict[str, Any],
            compared: dict[str, Any] | None = None, *, complete: bool = True) -> None:
+    """The JSON and its markdown table; ``code`` is the :func:`~splatkit.provenance.git_state` at the start."""
     from splatkit.io import write_json_atomic, write_text_atomic
     from splatkit.provenance import provenance
 
-    prov = provenance(config)
+    prov = {**provenance(config), **code}
     iterations = {stage: getattr(config, field) for stage, field in STEP_STAGES.items()}
     settings: dict[str, Any] = {"iterations": iterations,
                                 "device": config.device, "backend": config.backend, "downscale": config.downscale,

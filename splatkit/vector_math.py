@@ -2,12 +2,12 @@
 
 In a fresh process the first multi-threaded call of torch's CPU ``exp`` (MKL's vector maths behind
 ATen) sometimes computes the worker thread's half of the tensor with a relative error of up to 1.5e-4
-instead of ~1 ulp: 3 of 100 fresh processes on two threads, and only the first call (the next one is
-right). A Gaussian's scale is ``exp(log_scale)``, so such a process rendered its first view from
-conics up to 1e-4 off, and a run that started at stage 2 (stage 1 cached) could differ from one that
-did not. A first call on one thread (a one-element tensor never leaves the calling thread) removed it
-(0 of 160 processes), so :mod:`splatkit.gaussians` makes that call when it is imported, for the
-functions splatkit uses in both float dtypes. It computes nothing else and sets nothing.
+instead of ~1 ulp: 3 of 100 fresh processes on two threads, and only the first call (later calls are
+right). A Gaussian's scale is ``exp(log_scale)``, so such a process would render its first view from
+conics up to 1e-4 off, and a run that starts at stage 2 (stage 1 cached) could differ from one that
+does not. After a first call on one thread (a one-element tensor never leaves the calling thread), 0 of
+160 fresh processes went wrong, so :mod:`splatkit.gaussians` makes that call when it is imported, for
+the functions splatkit uses in both float dtypes. It computes nothing else and sets nothing.
 """
 
 from __future__ import annotations

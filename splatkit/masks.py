@@ -318,11 +318,10 @@ def candidate_masks(
         real_features = image_features(real, extractor, batch_size)
     elif len(real_features) != n:
         raise ValueError(f"real_features has {len(real_features)} feature maps for {n} image pairs")
-    diffs = []
-    for start in range(0, n, batch_size):
-        stop = min(start + batch_size, n)
-        feats = extractor(_to_batch_tensor(rendered[start:stop]))
-        diffs.append(feature_difference_batch(feats, real_features[start:stop], (h, w)))
+    rendered_features = image_features(rendered, extractor, batch_size)
+    diffs = [feature_difference_batch(rendered_features[start:start + batch_size],
+                                      real_features[start:start + batch_size], (h, w))
+             for start in range(0, n, batch_size)]
     d = np.concatenate(diffs) if diffs else np.zeros((0, h, w), np.float32)
     m_f = _cut_below(d)
     m_s = np.stack([structure_mask(rendered[i], real[i], seed=seed + i) for i in range(n)]) if n else d.copy()

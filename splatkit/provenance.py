@@ -65,20 +65,24 @@ def config_dict(config: Any) -> Any:
     return config
 
 
-def provenance(config: Any = None) -> dict[str, Any]:
+def provenance(config: Any = None, git: dict[str, Any] | None = None) -> dict[str, Any]:
     """The provenance block of a result file.
 
     Parameters
     ----------
     config : dataclass or dict, optional
         The resolved configuration the result was measured at (e.g. a ``DetectConfig``).
+    git : dict, optional
+        The :func:`git_state` of the code that ran, where it was taken before the work (a long
+        benchmark); read now by default.
 
     Returns
     -------
     dict
         ``git_commit``, ``git_dirty``, ``versions``, ``machine`` and ``config``.
     """
-    return {**git_state(), "versions": versions(), "machine": machine(), "config": config_dict(config)}
+    state = git_state() if git is None else git
+    return {**state, "versions": versions(), "machine": machine(), "config": config_dict(config)}
 
 
 __all__ = ["provenance", "git_state", "versions", "machine", "config_dict"]

@@ -260,7 +260,7 @@ def _write(path: Path, rows: list[dict], table: pd.DataFrame, config: DetectConf
     from splatkit.io import write_json_atomic, write_text_atomic
     from splatkit.provenance import provenance
 
-    prov = {**provenance(config), **code}
+    prov = provenance(config, git=code)
     iterations = {stage: getattr(config, field) for stage, field in STEP_STAGES.items()}
     settings: dict[str, Any] = {"iterations": iterations,
                                 "device": config.device, "backend": config.backend, "downscale": config.downscale,

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from dataclasses import replace
 
 import pytest
 
 from splatkit.batching import batch
+from splatkit.batching.ray_runner import default_cpus_per_task
 from splatkit.batching.tasks import FAULT_ENV, find_instances, injected_faults
 from splatkit.change import DetectConfig
 from splatkit.errors import ConfigError, InputError
@@ -59,6 +61,31 @@ def test_ray_matches_sequential_and_retries_a_failed_attempt(tiny_suite, sequent
     record = json.loads((tmp_path / "suite.json").read_text())
     assert record["n_instances"] == 1 and "git_commit" in record["provenance"]
     assert (tmp_path / "suite.md").is_file()
+
+
+def test_default_cpus_per_task_shares_the_cluster_among_the_tasks():
+    assert default_cpus_per_task([2], 20) == 1  # more tasks than cores: side by side, one thread each
+    assert default_cpus_per_task([2], 2) == 1
+    assert default_cpus_per_task([2], 1) == 2  # one task: every core
+    assert default_cpus_per_task([8, 8, 8], 4) == 6  # 24 CPUs among 4 tasks
+    assert default_cpus_per_task([4, 16], 1) == 4  # never more than the smallest node has
+    assert default_cpus_per_task([0, 8], 2) == 4  # a head without CPUs takes no tasks
+    assert default_cpus_per_task([0], 3) == 1
+
+
+def test_two_tasks_on_two_cpus_run_side_by_side_with_the_sequential_numbers(suite2, sequential, ray_cluster,
+                                                                              tmp_path):
+    seq_out, _ = sequential
+    result = batch(suite2, out=tmp_path, config=FAST, ray="local", progress=False)
+    assert [r.status for r in result.results] == ["done", "done"]
+    workers = set()
+    for name in NAMES:
+        log = (tmp_path / name / "batch.log").read_text()
+        assert ", 1 thread(s)," in log
+        workers.add(re.search(r"pid (\d+)", log).group(1))
+        # One thread here, the machine's cores in the sequential run: the same floats.
+        assert methods(tmp_path / name) == methods(seq_out / NAMES[0])
+    assert len(workers) == 2  # two Ray workers, one task each
 
 
 def test_always_failing_task_is_reported_and_finished_ones_are_read(suite2, sequential, tmp_path, monkeypatch):

@@ -90,3 +90,17 @@ def test_concat_keeps_order_and_rejects_mixed_fields():
     np.testing.assert_array_equal(both.means.numpy(), np.r_[np.zeros((2, 3)), np.ones((3, 3))])
     with pytest.raises(ValueError, match="differ in their fields"):
         Gaussians.concat([a, b.with_change(0)])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_check_finite_names_the_parameter_with_a_non_finite_value(dtype, bad):
+    g = random_gaussians(n=20, change_degree=0)
+    g = Gaussians(**{k: v.to(dtype) for k, v in g.tensors().items()})
+    g.check_finite()
+    for name in ("means", "sh_rest", "change_opacity_logits"):
+        broken = Gaussians(**{k: v.clone().requires_grad_(True) for k, v in g.tensors().items()})
+        with torch.no_grad():
+            getattr(broken, name).view(-1)[7] = bad
+        with pytest.raises(ValueError, match=f"Gaussians.{name} has non-finite values in 1 of 20"):
+            broken.check_finite()

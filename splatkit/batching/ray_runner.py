@@ -3,7 +3,7 @@
 ``ray`` selects where: ``"none"`` (sequential, in-process), ``"local"`` (a Ray instance on this machine),
 ``"auto"`` (the cluster at ``RAY_ADDRESS`` or one already running here, else local; sequential when
 Ray is not installed) or a cluster address (``HOST:6379``, ``ray://HOST:10001``). Both paths call the
-same :func:`splatkit.batching.tasks.execute` with the same thread counts, so they give the same results.
+same :func:`splatkit.batching.tasks.execute`, so at the same ``cpus_per_task`` they give the same results.
 
 Retries are the driver's, not Ray's (tasks are submitted with ``max_retries=0``): the attempts are then
 numbered the same in both modes, and an error in the user's input (a ``SplatkitError``) is reported at
@@ -69,16 +69,36 @@ class SequentialBackend:
         pass
 
 
+def default_cpus_per_task(node_cpus: list[int], n_tasks: int) -> int:
+    """CPUs per Ray task when ``--cpus-per-task`` is not given: the cluster's CPUs shared among the tasks.
+
+    One CPU per task once there are at least as many tasks as CPUs, so that tasks run side by side
+    on one thread each rather than one after another on several: a run's numba kernels gain little
+    from a second thread at small image sizes (the compositing's tiles are few and uneven, and about a
+    fifth of a step is single-threaded torch), so two tasks on one core each keep both cores busy.
+    Fewer tasks than CPUs get several threads each, never more than the smallest node's cores.
+
+    Parameters
+    ----------
+    node_cpus : list of int
+        CPUs of each node (0 for a node that takes no tasks, such as a head started with ``--num-cpus 0``).
+    n_tasks : int
+        Tasks still to run.
+    """
+    usable = [c for c in node_cpus if c > 0] or [1]
+    return max(1, min(min(usable), sum(usable) // max(1, n_tasks)))
+
+
 class RayBackend:
     """Submits tasks to a Ray cluster, each declaring ``cpus_per_task`` CPUs and its memory estimate."""
 
-    def __init__(self, ray_module, started: bool, cpus_per_task: int | None, memory_per_task: int | None):
+    def __init__(self, ray_module, started: bool, cpus_per_task: int | None, memory_per_task: int | None,
+                 n_tasks: int = 1):
         self.ray, self.started, self.memory = ray_module, started, memory_per_task
         nodes = [n for n in ray_module.nodes() if n.get("Alive")]
         node_cpus = [int(n["Resources"].get("CPU", 0)) for n in nodes] or [os.cpu_count() or 1]
         self.node_memory = max((int(n["Resources"].get("memory", 0)) for n in nodes), default=0)
-        # The smallest node's cores: every node can take a task, and a 2-core machine runs one at a time.
-        self.cpus = cpus_per_task or max(1, min(c for c in node_cpus if c > 0) if any(node_cpus) else 1)
+        self.cpus = cpus_per_task or default_cpus_per_task(node_cpus, n_tasks)
         if self.cpus > max(node_cpus):
             raise ConfigError(f"--cpus-per-task {self.cpus}: no Ray node has that many CPUs (largest: "
                               f"{max(node_cpus)}); lower it")
@@ -118,8 +138,9 @@ def _import_ray():
     return ray
 
 
-def open_backend(ray: str = "auto", cpus_per_task: int | None = None, memory_per_task: int | None = None):
-    """The backend ``ray`` selects (see the module docstring), connected and ready."""
+def open_backend(ray: str = "auto", cpus_per_task: int | None = None, memory_per_task: int | None = None,
+                 n_tasks: int = 1):
+    """The backend ``ray`` selects (see the module docstring), connected and ready for ``n_tasks`` tasks."""
     if cpus_per_task is not None and cpus_per_task < 1:
         raise ConfigError(f"--cpus-per-task must be >= 1; got {cpus_per_task}")
     if ray == "none":
@@ -132,7 +153,7 @@ def open_backend(ray: str = "auto", cpus_per_task: int | None = None, memory_per
             return SequentialBackend(cpus_per_task)
         raise ConfigError(f"--ray {ray} needs Ray: pip install 'splatkit-cd[ray]' (or use --ray none)")
     if module.is_initialized():
-        return RayBackend(module, False, cpus_per_task, memory_per_task)
+        return RayBackend(module, False, cpus_per_task, memory_per_task, n_tasks)
     local = {"num_cpus": os.cpu_count(), "include_dashboard": False, "log_to_driver": False}
     if ray == "local":
         module.init(address="local", **local)
@@ -150,7 +171,7 @@ def open_backend(ray: str = "auto", cpus_per_task: int | None = None, memory_per
         except (ConnectionError, ValueError) as err:
             raise ConfigError(f"--ray {ray}: cannot connect to a Ray cluster there ({err}); give the address "
                               "`ray start --head` printed, or local / none") from None
-    return RayBackend(module, True, cpus_per_task, memory_per_task)
+    return RayBackend(module, True, cpus_per_task, memory_per_task, n_tasks)
 
 
 def _runnable(task: Task, producers: dict[Path, str], results: dict[str, TaskResult]) -> bool:
@@ -198,8 +219,9 @@ def run_tasks(tasks: list[Task], *, ray: str = "auto", cpus_per_task: int | None
     ray : str
         ``"none"``, ``"local"``, ``"auto"`` or a Ray cluster address (module docstring).
     cpus_per_task : int, optional
-        CPUs each task declares, and its numba / torch threads (default: the cores of the smallest
-        node, i.e. one task at a time on this machine).
+        CPUs each task declares, and its numba / torch threads (default on Ray:
+        :func:`default_cpus_per_task`, one per task when there are at least as many tasks as CPUs;
+        sequentially: every core of this machine).
     memory_per_task : int, optional
         Bytes each task declares to Ray (default: :func:`estimate_memory`).
     retries : int
@@ -221,7 +243,8 @@ def run_tasks(tasks: list[Task], *, ray: str = "auto", cpus_per_task: int | None
             results[task.name] = TaskResult(task, "cached", summary)
         else:
             queue.append(task)
-    backend = open_backend(ray, cpus_per_task, memory_per_task) if queue else SequentialBackend(cpus_per_task)
+    backend = (open_backend(ray, cpus_per_task, memory_per_task, n_tasks=len(queue)) if queue
+               else SequentialBackend(cpus_per_task))
     try:
         with BatchProgress(len(tasks), backend.slots, enabled=progress, interval=2.0) as view:
             if progress:
@@ -235,4 +258,5 @@ def run_tasks(tasks: list[Task], *, ray: str = "auto", cpus_per_task: int | None
     return [results[t.name] for t in tasks]
 
 
-__all__ = ["run_tasks", "open_backend", "estimate_memory", "SequentialBackend", "RayBackend"]
+__all__ = ["run_tasks", "open_backend", "estimate_memory", "default_cpus_per_task", "SequentialBackend",
+           "RayBackend"]

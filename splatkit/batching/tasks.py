@@ -239,8 +239,9 @@ def execute(task: Task, attempt: int = 1, threads: int | None = None) -> dict[st
     task.run_dir.mkdir(parents=True, exist_ok=True)
     with open(task.log_path, "a", encoding="utf-8") as log, \
             contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        print(f"=== {task.name}: attempt {attempt}, pid {os.getpid()}, {time.strftime('%Y-%m-%d %H:%M:%S')}",
-              flush=True)
+        threads_note = f", {threads} thread(s)" if threads is not None else ""
+        print(f"=== {task.name}: attempt {attempt}, pid {os.getpid()}{threads_note}, "
+              f"{time.strftime('%Y-%m-%d %H:%M:%S')}", flush=True)
         try:
             if attempt <= injected_faults(task.name):
                 raise InjectedFault(f"{FAULT_ENV} fails attempt {attempt} of {task.name}")

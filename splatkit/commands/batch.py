@@ -9,8 +9,8 @@ import textwrap
 from splatkit.commands.detect import add_detect_options, config_from_args
 
 EPILOG = """examples:
-  splatkit batch datasets/synth-paslcd --out runs/suite --ray local          (this machine, one task at a time)
-  splatkit batch datasets/synth-paslcd --out runs/suite --ray none           (no Ray: the same results)
+  splatkit batch datasets/synth-paslcd --out runs/suite --ray local          (this machine, one task per core)
+  splatkit batch datasets/synth-paslcd --out runs/suite --ray none           (no Ray: one after another)
   splatkit batch pairs.csv --out runs/site --ray HEAD:6379 --cpus-per-task 8 (a cluster; see docs/CLUSTER.md)
   splatkit batch datasets/synth-paslcd --out runs/suite --instances 'Cantina/*' --ref-iters 1500 --downscale 2
 
@@ -30,8 +30,9 @@ def add_ray_options(p: argparse.ArgumentParser) -> None:
                         "(sequential when Ray is not installed); local: a Ray instance on this machine; ADDRESS: "
                         "a cluster (HOST:6379 or ray://HOST:10001); none: sequentially in this process")
     g.add_argument("--cpus-per-task", type=int, default=None, metavar="K",
-                   help="CPUs each task declares, and its numba/torch threads (default: the cores of the smallest "
-                        "node, i.e. one task at a time on one machine)")
+                   help="CPUs each task declares, and its numba/torch threads (default on Ray: the cluster's CPUs "
+                        "shared among the tasks, at most the smallest node's cores: one CPU per task, side by side, "
+                        "when there are at least as many tasks as CPUs; with --ray none: every core)")
     g.add_argument("--memory-per-task", type=float, default=None, metavar="GB",
                    help="memory each task declares to Ray (default: estimated from the images)")
     g.add_argument("--retries", type=int, default=2, help="further attempts of a failed task (default 2)")

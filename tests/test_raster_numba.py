@@ -354,6 +354,14 @@ def test_fused_projection_gradcheck():
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+def test_fused_sh_evaluates_rgb_only():
+    from splatkit.raster import numba_project
+
+    g, _ = scene(n=6, seed=31, stack=False)
+    with pytest.raises(ValueError, match="3 channels, got 1"):
+        numba_project.sh_colors(1, g.sh_dc[:, :1], g.sh_rest[..., :1], g.means, torch.zeros(3))
+
+
 @pytest.mark.parametrize("backend", ["numba", "torch"])
 def test_extra_stream_alone_equals_the_full_render(backend):
     """``rgb=False`` composites the change stream alone: same values and gradients as in the full pass

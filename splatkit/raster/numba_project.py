@@ -333,6 +333,22 @@ def _direction(means, center, i):
     return vx / n, vy / n, vz / n, n
 
 
+@njit(**_JIT)
+def _sh_rgb(basis, k, dc, rest, i):
+    """The three channels' ``sum_j basis[j] · coefficient[j]`` of Gaussian ``i`` before the offset.
+
+    Three scalar sums side by side: their additions overlap in the pipeline, where a loop over the
+    channels would wait for each sum in turn. Each sum adds its terms in increasing ``j``.
+    """
+    s0, s1, s2 = basis[0] * dc[i, 0], basis[0] * dc[i, 1], basis[0] * dc[i, 2]
+    for j in range(1, k):
+        b = basis[j]
+        s0 += b * rest[i, j - 1, 0]
+        s1 += b * rest[i, j - 1, 1]
+        s2 += b * rest[i, j - 1, 2]
+    return s0, s1, s2
+
+
 @njit(parallel=True, **_JIT)
 def _sh_fwd(degree, means, center, dc, rest, out):
     k = (degree + 1) ** 2
@@ -343,11 +359,10 @@ def _sh_fwd(degree, means, center, dc, rest, out):
       for i in range(task * _CHUNK, min(n, (task + 1) * _CHUNK)):
         x, y, z, _ = _direction(means, center, i)
         _basis(degree, x, y, z, basis, none)
-        for ch in range(dc.shape[1]):
-            s = basis[0] * dc[i, ch]
-            for j in range(1, k):
-                s += basis[j] * rest[i, j - 1, ch]
-            out[i, ch] = max(s + 0.5, 0.0)
+        s0, s1, s2 = _sh_rgb(basis, k, dc, rest, i)
+        out[i, 0] = max(s0 + 0.5, 0.0)
+        out[i, 1] = max(s1 + 0.5, 0.0)
+        out[i, 2] = max(s2 + 0.5, 0.0)
 
 
 @njit(parallel=True, **_JIT)
@@ -366,11 +381,9 @@ def _sh_bwd(degree, means, center, dc, rest, g_out, g_means, g_dc, g_rest):
         x, y, z, n = _direction(means, center, i)
         _basis(degree, x, y, z, basis, d)
         gdx = gdy = gdz = 0.0
-        for ch in range(dc.shape[1]):
-            s = basis[0] * dc[i, ch]
-            for j in range(1, k):
-                s += basis[j] * rest[i, j - 1, ch]
-            g = g_out[i, ch] if s + 0.5 >= 0.0 else 0.0  # clamp_min passes at the bound
+        sums = _sh_rgb(basis, k, dc, rest, i)
+        for ch in range(3):
+            g = g_out[i, ch] if sums[ch] + 0.5 >= 0.0 else 0.0  # clamp_min passes at the bound
             g_dc[i, ch] = basis[0] * g
             for j in range(1, k):
                 g_rest[i, j - 1, ch] = basis[j] * g
@@ -411,10 +424,13 @@ def sh_colors(degree: int, sh_dc: torch.Tensor, sh_rest: torch.Tensor, means: to
               center: torch.Tensor) -> torch.Tensor:
     """``eval_sh(degree, cat([sh_dc[:, None], sh_rest], 1), normalize(means - center))``, fused (CPU).
 
-    ``sh_dc`` (N, C), ``sh_rest`` (N, K - 1, C) with ``K >= (degree + 1)²``; differentiable in
+    ``sh_dc`` (N, 3), ``sh_rest`` (N, K - 1, 3) with ``K >= (degree + 1)²``; differentiable in
     ``means``, ``sh_dc`` and ``sh_rest``.
     """
     k = (degree + 1) ** 2
     if sh_rest.shape[1] + 1 < k:
         raise ValueError(f"eval_sh: degree {degree} needs {k} coefficients, got {sh_rest.shape[1] + 1}")
+    if sh_dc.shape[1] != 3:
+        raise ValueError(f"sh_colors: the fused kernel evaluates RGB (3 channels), got {sh_dc.shape[1]}; use "
+                         "splatkit.raster.sh.eval_sh")
     return _SH.apply(int(degree), means, center, sh_dc, sh_rest)

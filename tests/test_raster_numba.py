@@ -358,7 +358,7 @@ def test_fused_sh_evaluates_rgb_only():
     from splatkit.raster import numba_project
 
     g, _ = scene(n=6, seed=31, stack=False)
-    with pytest.raises(ValueError, match="3 channels, got 1"):
+    with pytest.raises(ValueError, match=r"RGB \(3 channels\), got 1"):
         numba_project.sh_colors(1, g.sh_dc[:, :1], g.sh_rest[..., :1], g.means, torch.zeros(3))
 
 

@@ -1,7 +1,8 @@
 """Many scenes, many settings: :func:`batch` runs ``detect`` on every instance, :func:`sweep` over a grid.
 
 Each instance (and setting) is one task: in this process one after another (``ray="none"``), or a Ray
-task on this machine or a cluster (``ray="local"``, ``"auto"``, an address), with the same results.
+task on this machine or a cluster (``ray="local"``, ``"auto"``, an address), with the same results at
+the same ``cpus_per_task`` (whose default differs: every core in-process, shared among the tasks on Ray).
 Re-running the same call resumes: finished runs are read from their folders, interrupted ones resume
 from their last finished stage.
 

@@ -77,7 +77,8 @@ def add_parser(subparsers) -> None:
         description=textwrap.fill(
             "Run the MV-3DCD pipeline (splatkit detect) on every PASLCD-layout instance found under ROOT, "
             "or on every raw photo folder pair of a CSV file (columns name,ref_dir,inf_dir), each as one "
-            "task: in this process, or as Ray tasks on this machine or a cluster, with the same results. "
+            "task: in this process, or as Ray tasks on this machine or a cluster, with the same results at the "
+            "same --cpus-per-task. "
             "Writes the suite tables (per instance, per scene, per lighting instance).", width=100),
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", help="dataset folder (searched recursively for images/ + sparse/), one instance, "

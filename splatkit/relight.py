@@ -24,6 +24,11 @@ Modes (:data:`RELIGHT_MODES`):
 The fit uses a Cauchy loss on the per-pixel colour residual, whose influence falls off for large
 residuals, so that the pixels of a real change (large and inconsistent across views) pull the
 shared parameters less than the many pixels of the lighting change.
+
+The geometry and opacities are frozen, so each view's render is linear in the colours: the fit
+computes every view's compositing weights once (:func:`splatkit.raster.blend_weights`) and its
+unclamped SH colours once, and a step is a sparse product instead of a render
+(:class:`FrozenViews`): the same image up to float32 rounding (tested), at a fraction of the cost.
 """
 
 from __future__ import annotations
@@ -33,11 +38,13 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
+import scipy.sparse
 import torch
 
 from splatkit.cameras import Camera
 from splatkit.gaussians import SH_C0, Gaussians
-from splatkit.raster import ViewGeometries, rasterize
+from splatkit.raster import blend_weights, camera_tensors, rasterize, view_directions
+from splatkit.raster.sh import eval_sh
 from splatkit.train import torch_threads
 
 RelightMode = Literal["none", "affine", "gain", "sh"]
@@ -179,6 +186,78 @@ def total_variation(params: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
     return (diff.sum(dim=1) if diff.ndim == 2 else diff).mean()
 
 
+class _Product(torch.autograd.Function):
+    """``matrix @ x`` of a scipy CSR matrix and a dense (N, C) tensor; the backward is ``matrix.T @ grad``.
+
+    Single-threaded scipy products, each output a sum in a fixed order: the same bits on any thread count.
+    """
+
+    @staticmethod
+    def forward(ctx, x, matrix):
+        ctx.matrix = matrix
+        return torch.from_numpy(matrix @ x.detach().cpu().numpy()).to(x.device)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        return torch.from_numpy(ctx.matrix.T @ grad.detach().cpu().numpy()).to(grad.device), None
+
+
+class FrozenViews:
+    """Renders of a model whose geometry and opacities are frozen, as functions of its colours.
+
+    For view ``b``, on first use: the compositing weights ``W_b`` (:func:`~splatkit.raster.blend_weights`)
+    and the model's colours before the clamp, ``SH · Y + 0.5``, along that view's directions. A
+    colour fit then renders view ``b`` as ``W_b @ max(colours, 0)`` (black background, as
+    :func:`~splatkit.raster.rasterize` by default): one sparse product and its transpose per step.
+
+    Parameters
+    ----------
+    g : Gaussians
+        The frozen model (detached).
+    cameras : sequence of Camera
+    backend : str
+        The rasterizer whose compositing weights are used.
+    """
+
+    def __init__(self, g: Gaussians, cameras: Sequence[Camera], backend: str = "auto") -> None:
+        self.g, self.cameras, self.backend = g, cameras, backend
+        self._views: dict[int, tuple[scipy.sparse.csr_matrix, torch.Tensor]] = {}
+
+    def unclamped_colors(self, b: int) -> torch.Tensor:
+        """(N, 3) colours ``SH · Y + 0.5`` of the model in view ``b``, before the ``max(·, 0)``."""
+        return self._view(b)[1]
+
+    def render(self, b: int, colors: torch.Tensor) -> torch.Tensor:
+        """(3, H, W) image of view ``b`` with per-Gaussian ``colors`` (N, 3) (clamped already); differentiable."""
+        matrix, _ = self._view(b)
+        cam = self.cameras[b]
+        return _Product.apply(colors, matrix).T.reshape(3, cam.height, cam.width)
+
+    def _view(self, b: int) -> tuple:
+        if b not in self._views:
+            cam = self.cameras[b]
+            matrix = blend_weights(self.g, cam, backend=self.backend)
+            _, _, center = camera_tensors(cam, self.g.device, self.g.means.dtype)
+            unclamped = eval_sh(self.g.sh_degree, self.g.sh, view_directions(self.g.means, center), clamp=False)
+            self._views[b] = (matrix, unclamped.detach())
+        return self._views[b]
+
+
+def fitted_colors(unclamped: torch.Tensor, params: torch.Tensor | None, config: RelightConfig) -> torch.Tensor:
+    """(N, 3) colours of the relit model of ``params`` in one view, from the view's unclamped colours.
+
+    ``"gain"``: ``max(k · colour, 0)`` (:func:`scaled_colors` scales the colour before the clamp);
+    ``"sh"``: ``max(colour + offset, 0)`` (:func:`offset_colors`); otherwise ``max(colour, 0)``.
+    """
+    if params is None:
+        return unclamped.clamp_min(0.0)
+    if config.mode == "gain":
+        gain = params.clamp(-config.max_log_gain, config.max_log_gain).exp()
+        return (unclamped * gain[:, None]).clamp_min(0.0)
+    return (unclamped + params).clamp_min(0.0)
+
+
 def _model(base: Gaussians, params: torch.Tensor | None, config: RelightConfig) -> Gaussians:
     """The relit model of the current parameters (``base`` when the mode fits no per-Gaussian colour)."""
     if params is None:
@@ -230,7 +309,7 @@ def relight(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, config:
     losses: list[float] = []
     from tqdm.auto import tqdm
 
-    geometries = ViewGeometries(backend)  # the geometry is frozen: each camera's projection and bins once
+    views = FrozenViews(base, cameras, backend)
     rng = np.random.default_rng(config.seed)
     order: list[int] = []
     with torch_threads(FIT_TORCH_THREADS if device.type == "cpu" else None):
@@ -238,10 +317,8 @@ def relight(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray, config:
             if not order:
                 order = list(rng.permutation(len(cameras)))
             b = order.pop()
-            out = rasterize(_model(base, params, config), cameras[b], backend=backend, check_finite=False,
-                            geometry=geometries.get(b, base, cameras[b]))
-            assert out.rgb is not None  # rendered with rgb=True
-            loss = cauchy_loss(apply_affine(out.rgb, affine[b]), targets[b], config.scale)
+            rgb = views.render(b, fitted_colors(views.unclamped_colors(b), params, config))
+            loss = cauchy_loss(apply_affine(rgb, affine[b]), targets[b], config.scale)
             if pairs is not None:
                 assert params is not None  # pairs exist only with per-Gaussian parameters
                 loss = loss + config.smoothness * total_variation(params, pairs)
@@ -298,5 +375,6 @@ def relight_renders(g: Gaussians, cameras: Sequence[Camera], images: np.ndarray,
     return render_relit(relit, cameras, backend=backend)
 
 
-__all__ = ["RELIGHT_MODES", "RelightConfig", "Relit", "relight", "render_relit", "relight_renders", "scaled_colors",
-           "offset_colors", "apply_affine", "cauchy_loss", "neighbour_pairs", "total_variation", "NEIGHBOURS"]
+__all__ = ["RELIGHT_MODES", "RelightConfig", "Relit", "FrozenViews", "fitted_colors", "relight", "render_relit",
+           "relight_renders", "scaled_colors", "offset_colors", "apply_affine", "cauchy_loss", "neighbour_pairs",
+           "total_variation", "NEIGHBOURS"]

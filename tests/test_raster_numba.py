@@ -533,3 +533,52 @@ def test_storage_order_of_the_gaussians_changes_no_bit():
         assert torch.equal(a, b)
     for a, b in zip(grads, grads_p):
         assert torch.equal(a[perm], b)
+
+
+
+@pytest.mark.parametrize("size", [(45, 29), (16, 16), (33, 1)])
+def test_blend_weights_are_the_linear_map_from_colours_to_the_image(size):
+    """``W @ colors + (1 - W.sum(1)) bg`` is the composited image; both backends give the same pairs and weights."""
+    g, cam = scene(n=400, width=size[0], height=size[1], seed=3)
+    viewmat = torch.tensor(cam.world_to_camera, dtype=torch.float32)
+    K = torch.tensor(cam.K, dtype=torch.float32)
+    with torch.no_grad():
+        p = project_gaussians(g.means, g.quats, g.scales, viewmat, K, cam.width, cam.height)
+        bins = bin_gaussians(p, cam.width, cam.height)
+        colors, bg = torch.rand(len(g), 3, dtype=torch.float64), torch.tensor([0.1, 0.2, 0.3])
+        image, alpha, _, _ = torch_backend.composite(p.means2d, p.conics, g.opacities, colors.float(), bins, cam.width,
+                                                     cam.height, bg)
+    triplets = {}
+    for name, module in (("torch", torch_backend), ("numba", numba_backend)):
+        pixels, gids, weights = module.blend_weights(p.means2d, p.conics, g.opacities, bins, cam.width, cam.height)
+        assert weights.dtype == torch.float32 and bool((weights > 0).all())
+        order = np.lexsort((gids.numpy(), pixels.numpy()))
+        triplets[name] = pixels.numpy()[order], gids.numpy()[order], weights.numpy()[order]
+        w = np.zeros((cam.width * cam.height, len(g)))
+        np.add.at(w, (pixels.numpy(), gids.numpy()), weights.numpy())
+        weight_sum = w.sum(1).reshape(cam.height, cam.width)
+        linear = (w @ colors.numpy()).reshape(cam.height, cam.width, 3) + (1 - weight_sum)[..., None] * bg.numpy()
+        np.testing.assert_allclose(linear, image.numpy(), atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(weight_sum, alpha.numpy(), atol=1e-5, err_msg=name)
+    assert float(alpha.max()) > 0.99  # the stack saturates pixels: the early stop is in the weights
+    (pr, gr, wr), (pn, gn, wn) = triplets["torch"], triplets["numba"]
+    np.testing.assert_array_equal(pn, pr)
+    np.testing.assert_array_equal(gn, gr)
+    np.testing.assert_allclose(wn, wr, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_blend_weights_front_door_reproduces_the_render(backend):
+    from splatkit.raster import blend_weights, camera_tensors, view_directions
+    from splatkit.raster.sh import eval_sh
+
+    g, cam = scene(width=37, height=23, seed=2)
+    matrix = blend_weights(g, cam, backend=backend)
+    assert matrix.shape == (cam.width * cam.height, len(g)) and matrix.dtype == np.float32
+    _, _, center = camera_tensors(cam, "cpu", torch.float32)
+    with torch.no_grad():
+        colors = eval_sh(g.sh_degree, g.sh, view_directions(g.means, center)).numpy()
+        rgb = rasterize(g, cam, backend=backend).rgb.numpy()
+    np.testing.assert_allclose((matrix @ colors).T.reshape(3, cam.height, cam.width), rgb, atol=1e-5)
+    empty = blend_weights(Gaussians.empty(), cam, backend=backend)
+    assert empty.shape == (cam.width * cam.height, 0) and empty.nnz == 0

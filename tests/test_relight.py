@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from splatkit import raster
 from splatkit.cameras import Camera
 from splatkit.gaussians import Gaussians
 from splatkit.raster import rasterize
 from splatkit.relight import (
+    FrozenViews,
     RelightConfig,
     apply_affine,
+    fitted_colors,
     neighbour_pairs,
     offset_colors,
     relight,
@@ -168,18 +169,48 @@ def test_smoothness_keeps_a_fine_texture_out_of_the_gains():
     assert err(smooth) > 2 * err(free)
 
 
-def test_the_fit_projects_each_camera_once_with_the_same_result(scene, monkeypatch):
+def test_the_fit_computes_each_views_weights_once(scene, monkeypatch):
+    import splatkit.relight as relight_module
+
     colors, shadow, recolor, cams = scene
     g, photos = _plane(colors), _photos(colors, shadow, recolor, cams)
-    config = RelightConfig(iterations=2 * len(cams))
     calls = []
-    project_view = raster.project_view
-    monkeypatch.setattr(raster, "project_view", lambda *a, **k: calls.append(a[1]) or project_view(*a, **k))
-    cached = relight(g, cams, photos, config, backend="numba")
+    weights = relight_module.blend_weights
+    monkeypatch.setattr(relight_module, "blend_weights", lambda *a, **k: calls.append(a[1]) or weights(*a, **k))
+    relight(g, cams, photos, RelightConfig(iterations=3 * len(cams)), backend="numba")
     assert len(calls) == len(cams)
-    monkeypatch.setattr(raster.ViewGeometries, "get", lambda *a: None)  # project at every step
-    fresh = relight(g, cams, photos, config, backend="numba")
-    assert torch.equal(cached.gaussians.sh_dc, fresh.gaussians.sh_dc) and torch.equal(cached.affine, fresh.affine)
+
+
+@pytest.mark.parametrize("mode", ["gain", "sh", "affine"])
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_the_fits_sparse_render_is_the_relit_models_render(scene, mode, backend):
+    """The fit renders a view as its compositing weights times the relit colours: the rasterizer's image
+    of the relit model, clamp included, and its gradient is the rasterizer's too."""
+    colors, shadow, recolor, cams = scene
+    g = _plane(colors)
+    with torch.no_grad():  # view-dependent colours, some clamped at 0 in some views
+        g.sh_rest.copy_(0.6 * torch.randn(g.sh_rest.shape, generator=torch.Generator().manual_seed(0)))
+    config = RelightConfig(mode=mode, max_log_gain=0.5)
+    gen = torch.Generator().manual_seed(1)
+    params = None if mode == "affine" else torch.randn((len(g),) if mode == "gain" else (len(g), 3), generator=gen)
+    views = FrozenViews(g.detach(), cams, backend)
+    for b in (0, 3):
+        unclamped = views.unclamped_colors(b)
+        assert bool((unclamped < 0).any()) and bool((unclamped > 0).any())
+        leaf = None if params is None else params.clone().requires_grad_(True)
+        sparse = views.render(b, fitted_colors(unclamped, leaf, config))
+        ref_leaf = None if params is None else params.clone().requires_grad_(True)
+        if mode == "gain":
+            relit = scaled_colors(g.detach(), ref_leaf.clamp(-0.5, 0.5))
+        else:
+            relit = g.detach() if mode == "affine" else offset_colors(g.detach(), ref_leaf)
+        ref = rasterize(relit, cams[b], backend=backend).rgb
+        torch.testing.assert_close(sparse, ref, rtol=0, atol=2e-5)
+        if params is not None:
+            upstream = torch.randn(ref.shape, generator=gen)
+            (sparse * upstream).sum().backward()
+            (ref * upstream).sum().backward()
+            torch.testing.assert_close(leaf.grad, ref_leaf.grad, rtol=1e-4, atol=1e-5)
 
 
 def test_the_fit_gives_the_same_result_on_any_torch_thread_count(scene):

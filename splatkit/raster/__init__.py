@@ -22,6 +22,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+import scipy.sparse
 import torch
 
 from splatkit.cameras import Camera
@@ -38,8 +39,8 @@ BACKENDS = {
 #: Backends whose kernels run only on CPU tensors / only on CUDA tensors.
 CPU_ONLY, CUDA_ONLY = ("numba",), ("gsplat",)
 
-__all__ = ["RenderOutput", "Stream", "ViewGeometry", "ViewGeometries", "rasterize", "project_view", "change_stream",
-           "resolve_backend", "camera_tensors"]
+__all__ = ["RenderOutput", "Stream", "ViewGeometry", "ViewGeometries", "rasterize", "project_view", "blend_weights",
+           "change_stream", "resolve_backend", "camera_tensors"]
 
 
 @dataclass
@@ -278,6 +279,49 @@ def rasterize(
         out.extra[name] = extra_image.permute(2, 0, 1)
         out.extra_alpha[name] = extra_alpha
     return out
+
+
+@torch.no_grad()
+def blend_weights(gaussians: Gaussians, camera: Camera, *, backend: str = "auto",
+                  geometry: ViewGeometry | None = None) -> scipy.sparse.csr_matrix:
+    """The compositing weights of one view: the linear map from colours to its image.
+
+    With the means, rotations, scales and opacities fixed, the rendered colour image is linear in
+    the per-Gaussian colours: ``rgb = W @ colors + (1 - W.sum(1)) · background`` with
+    ``W[p, i] = α_i T_i`` of pixel ``p`` (:func:`rasterize`'s compositing rules). A fit of colours
+    alone (:mod:`splatkit.relight`) then needs one sparse product per step instead of a render.
+
+    Parameters
+    ----------
+    gaussians : Gaussians
+    camera : Camera
+    backend : str
+        As :func:`rasterize`; ``"gsplat"`` (which has no such kernel) uses the torch reference.
+    geometry : ViewGeometry, optional
+        This camera's :func:`project_view` of ``gaussians``.
+
+    Returns
+    -------
+    (H * W, N) scipy.sparse.csr_matrix
+        In the Gaussians' dtype, on the CPU; row ``p = row * W + column``. (A scipy matrix: torch's
+        sparse CSR is in beta, and its product's backward is tens of times slower than the product
+        with the transpose.)
+    """
+    width, height, n = camera.width, camera.height, len(gaussians)
+    resolved = resolve_backend(backend, gaussians.device)
+    module = importlib.import_module(BACKENDS["torch" if resolved == "gsplat" else resolved])
+    if n == 0:
+        return scipy.sparse.csr_matrix((width * height, 0), dtype=gaussians.means.detach().cpu().numpy().dtype)
+    if geometry is None:
+        viewmat, K, _ = camera_tensors(camera, gaussians.device, gaussians.means.dtype)
+        projected, bins = _project_and_bin(module, gaussians, viewmat, K, width, height)
+    else:
+        _check_geometry(geometry, gaussians, camera)
+        projected, bins = geometry.projected, geometry.bins
+    pixels, gaussians_ids, weights = module.blend_weights(projected.means2d, projected.conics, gaussians.opacities,
+                                                          bins, width, height)
+    return scipy.sparse.csr_matrix((weights.cpu().numpy(), (pixels.cpu().numpy(), gaussians_ids.cpu().numpy())),
+                                   shape=(width * height, n))
 
 
 @torch.no_grad()

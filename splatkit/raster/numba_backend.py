@@ -73,7 +73,7 @@ from splatkit.raster.torch_backend import ALPHA_MAX, ALPHA_MIN, POWER_MIN, T_MIN
 configure_numba()
 
 # The front door picks up project_gaussians / sh_colors / bin_gaussians from a backend module.
-__all__ = ["composite", "bin_gaussians", "project_gaussians", "sh_colors"]
+__all__ = ["composite", "blend_weights", "bin_gaussians", "project_gaussians", "sh_colors"]
 
 _JIT = dict(cache=True, fastmath=False, nogil=True)
 
@@ -287,7 +287,8 @@ _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 @njit(parallel=True, **_JIT)
 def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids, tile_ranges,
                     tiles_x, pix_x, pix_y, background, consts, footprints, boxes, falloff_offsets, span_min_width,
-                    save_falloffs, falloffs, image, alpha, x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop):
+                    save_falloffs, falloffs, save_weights, weights, image, alpha, x_image, x_alpha, t_end, x_t_end,
+                    n_stop, x_n_stop):
     """Front-to-back compositing of every tile; writes the outputs in place.
 
     Parameters
@@ -313,6 +314,10 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         the backward's test) is stored in the block of its intersection (cells of its tile box,
         :func:`_live_intersections`), so the backward reads the same values instead of evaluating
         ``exp`` again (a third of the backward's time).
+    save_weights : bool, weights (falloff_offsets[-1],) float64
+        Where ``save_weights``, the main stream's blending weight ``α T`` of every pixel a Gaussian
+        contributes to, in the cell layout of ``falloffs`` (the other cells are left as they are:
+        :func:`blend_weights` hands in zeros).
     image (H, W, C), alpha (H, W), x_image (H, W, E), x_alpha (H, W)
         Outputs in the dtype.
     t_end, x_t_end (H, W) float64; n_stop, x_n_stop (H, W) int32
@@ -386,6 +391,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                                     acc[p, ch] += w * col[ch]
                                 acc_w[p] += w
                                 trans[p] = t_new
+                                if save_weights:
+                                    weights[cell0 + ly * (bx1 - bx0) + lx] = w
                     if not state[p] & _EXTRA_DONE:
                         al = min(alpha_max, xo * falloff)
                         if al >= alpha_min:
@@ -587,6 +594,7 @@ def _falloff_buffer(size: int, dtype: np.dtype) -> np.ndarray:
 
 
 _SCRATCH = threading.local()
+_NO_WEIGHTS = np.zeros(0)  # the forward's weights buffer where none are saved
 
 
 def _scratch(name: str, shape: tuple[int, int]) -> np.ndarray:
@@ -614,37 +622,51 @@ def _np(x: torch.Tensor, dtype=None) -> np.ndarray:
     return np.ascontiguousarray(x.cpu().numpy())
 
 
+def _prepare(means2d, conics, opacities, colors, x_opacities, x_values, gids, tile_ranges, tiles_x, width, height,
+             has_main, has_extra, background):
+    """What both kernels read: the packed Gaussians of the live intersections and the shared arguments.
+
+    Returns ``(npd, arrays, live_gids, falloff_offsets, common)``: the numpy dtype, the packed
+    ``(means2d, conics, opacities, colors, x_opacities, x_values)``, the live intersections'
+    Gaussians in the model's numbering, their blocks of saved cells, and the arguments from
+    ``has_main`` to ``span_min_width`` of :func:`_forward_kernel` (``falloff_offsets`` among them;
+    ``background`` (C,) float64 is one of them).
+    """
+    npd = torch.empty(0, dtype=means2d.dtype).numpy().dtype
+    arrays = (
+        _np(means2d), _np(conics, means2d.dtype), _np(opacities, means2d.dtype), _np(colors, means2d.dtype),
+        _np(x_opacities, means2d.dtype), _np(x_values, means2d.dtype),
+    )
+    bin_gids, bin_ranges = _np(gids, torch.int64), _np(tile_ranges, torch.int64)
+    pix_x, pix_y = np.arange(width, dtype=npd) + npd.type(0.5), np.arange(height, dtype=npd) + npd.type(0.5)
+    footprints = np.empty((means2d.shape[0], 5))
+    boxes = np.empty((means2d.shape[0], 4), np.int64)
+    _footprints_kernel(arrays[0], arrays[1], arrays[2], arrays[4], has_main, has_extra, np.finfo(npd).eps,
+                       footprints, boxes)
+    live_gids, live_ranges, falloff_offsets = _live_intersections(bin_gids, bin_ranges, tiles_x, width, height, boxes)
+    # The kernels read the Gaussians packed in the order the tiles first meet them: a tile's next
+    # Gaussian is then mostly near the last one in memory instead of anywhere in the model.
+    order, local_gids = _first_seen_order(live_gids, means2d.shape[0])
+    arrays = tuple(np.take(a, order, axis=0) for a in arrays)
+    footprints, boxes = np.take(footprints, order, axis=0), np.take(boxes, order, axis=0)
+    common = (has_main, has_extra, local_gids, live_ranges, tiles_x, pix_x, pix_y, background,
+              _constants(npd), footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH))
+    return npd, arrays, live_gids, falloff_offsets, common
+
+
 class _Composite(torch.autograd.Function):
     """Autograd wrapper: numba forward, numba backward; gradients for every float input."""
 
     @staticmethod
     def forward(ctx, means2d, conics, opacities, colors, background, x_values, x_opacities, gids, tile_ranges,
                 tiles_x, width, height, has_main, has_extra, grad_enabled):
-        dtype = means2d.dtype
-        npd = torch.empty(0, dtype=dtype).numpy().dtype
-        arrays = (
-            _np(means2d), _np(conics, dtype), _np(opacities, dtype), _np(colors, dtype),
-            _np(x_opacities, dtype), _np(x_values, dtype),
-        )
-        bin_gids, bin_ranges = _np(gids, torch.int64), _np(tile_ranges, torch.int64)
-        pix_x, pix_y = np.arange(width, dtype=npd) + npd.type(0.5), np.arange(height, dtype=npd) + npd.type(0.5)
-        footprints = np.empty((means2d.shape[0], 5))
-        boxes = np.empty((means2d.shape[0], 4), np.int64)
-        _footprints_kernel(arrays[0], arrays[1], arrays[2], arrays[4], has_main, has_extra, np.finfo(npd).eps,
-                           footprints, boxes)
-        live_gids, live_ranges, falloff_offsets = _live_intersections(bin_gids, bin_ranges, tiles_x, width, height,
-                                                                      boxes)
-        # The kernels read the Gaussians packed in the order the tiles first meet them: a tile's next
-        # Gaussian is then mostly near the last one in memory instead of anywhere in the model.
-        order, local_gids = _first_seen_order(live_gids, means2d.shape[0])
-        arrays = tuple(np.take(a, order, axis=0) for a in arrays)
-        footprints, boxes = np.take(footprints, order, axis=0), np.take(boxes, order, axis=0)
+        npd, arrays, live_gids, falloff_offsets, common = _prepare(
+            means2d, conics, opacities, colors, x_opacities, x_values, gids, tile_ranges, tiles_x, width, height,
+            has_main, has_extra, _np(background, torch.float64))
         save_falloffs = grad_enabled and any(ctx.needs_input_grad)  # (needs_input_grad ignores no_grad)
         if not save_falloffs:
             falloff_offsets[:] = 0
         falloffs = _falloff_buffer(falloff_offsets[-1], npd)
-        common = (has_main, has_extra, local_gids, live_ranges, tiles_x, pix_x, pix_y, _np(background, torch.float64),
-                  _constants(npd), footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH))
         n_ch, n_x = colors.shape[1], x_values.shape[1]
         image = np.empty((height, width, n_ch), npd)
         alpha = np.empty((height, width), npd)
@@ -655,10 +677,10 @@ class _Composite(torch.autograd.Function):
         n_stop = np.empty((height, width), np.int32)
         x_n_stop = np.zeros((height, width), np.int32)
         with numba.parallel_chunksize(1):
-            _forward_kernel(*arrays, *common, save_falloffs, falloffs, image, alpha, x_image, x_alpha,
-                            t_end, x_t_end, n_stop, x_n_stop)
+            _forward_kernel(*arrays, *common, save_falloffs, falloffs, False, _NO_WEIGHTS, image, alpha, x_image,
+                            x_alpha, t_end, x_t_end, n_stop, x_n_stop)
         ctx.arrays, ctx.common, ctx.state = arrays, common, (falloffs, t_end, x_t_end, n_stop, x_n_stop)
-        ctx.live_gids, ctx.n, ctx.dtype = live_gids, means2d.shape[0], dtype
+        ctx.live_gids, ctx.n, ctx.dtype = live_gids, means2d.shape[0], means2d.dtype
         return tuple(torch.from_numpy(a) for a in (image, alpha, x_image, x_alpha))
 
     @staticmethod
@@ -749,6 +771,64 @@ def composite(
     if not has_extra:
         return image, alpha, None, None
     return image, alpha, x_image, x_alpha
+
+
+@njit(**_JIT)
+def _weight_entries(local_gids, live_gids, live_ranges, tiles_x, width, height, boxes, falloff_offsets, weights,
+                    pixels, gaussians, values):
+    """The positive cells of the forward's saved ``weights`` as (pixel, Gaussian, weight) triples.
+
+    ``pixels`` / ``gaussians`` / ``values`` of at least the positive cells' count; returns how many
+    were written. ``boxes`` in the packed numbering of ``local_gids``, Gaussians out in the model's.
+    """
+    n = 0
+    for tile in range(live_ranges.shape[0] - 1):
+        tx0, ty0, tw, th = _tile_origin(tile, tiles_x, width, height)
+        for k in range(live_ranges[tile], live_ranges[tile + 1]):
+            y0, y1, x0, x1 = _tile_box(boxes, local_gids[k], tx0, ty0, tw, th)
+            cell = falloff_offsets[k]
+            for ly in range(y0, y1):
+                for lx in range(x0, x1):
+                    if weights[cell] > 0.0:
+                        pixels[n] = (ty0 + ly) * width + tx0 + lx
+                        gaussians[n] = live_gids[k]
+                        values[n] = weights[cell]
+                        n += 1
+                    cell += 1
+    return n
+
+
+@torch.no_grad()
+def blend_weights(
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    bins: TileBins,
+    width: int,
+    height: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The compositing weights ``α_i T_i`` of every contributing (pixel, Gaussian) pair (numba, CPU).
+
+    Parameters and returns as :func:`splatkit.raster.torch_backend.blend_weights`; the weights are the
+    forward kernel's own (float64 sums of the same factors), rounded to the inputs' dtype.
+    """
+    n = means2d.shape[0]
+    none = means2d.new_zeros(n, 0)
+    npd, arrays, live_gids, falloff_offsets, common = _prepare(
+        means2d, conics, opacities, none, means2d.new_zeros(n), none, bins.gaussian_ids, bins.tile_ranges,
+        bins.tiles_x, width, height, True, False, np.zeros(0))
+    cells = int(falloff_offsets[-1])
+    weights = np.zeros(cells)
+    outputs = (np.empty((height, width, 0), npd), np.empty((height, width), npd), np.zeros((height, width, 0), npd),
+               np.zeros((height, width), npd), np.empty((height, width)), np.ones((height, width)),
+               np.empty((height, width), np.int32), np.zeros((height, width), np.int32))
+    with numba.parallel_chunksize(1):
+        _forward_kernel(*arrays, *common, False, _falloff_buffer(0, npd), True, weights, *outputs)
+    pixels, gaussians, values = np.empty(cells, np.int64), np.empty(cells, np.int64), np.empty(cells)
+    count = _weight_entries(common[2], live_gids, common[3], bins.tiles_x, width, height, common[10], falloff_offsets,
+                            weights, pixels, gaussians, values)
+    return (torch.from_numpy(pixels[:count].copy()), torch.from_numpy(gaussians[:count].copy()),
+            torch.from_numpy(values[:count].astype(npd)))
 
 
 # ---------------------------------------------------------------------------------------------- binning

@@ -45,7 +45,7 @@ def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:
     return torch.stack(out, dim=-1)
 
 
-def eval_sh(degree: int, coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+def eval_sh(degree: int, coeffs: torch.Tensor, dirs: torch.Tensor, clamp: bool = True) -> torch.Tensor:
     """Colour-like values ``max(Σ_k coeffs_k Y_k(dir) + 0.5, 0)`` as 3DGS does.
 
     Parameters
@@ -56,6 +56,8 @@ def eval_sh(degree: int, coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tens
         SH coefficients, ``K >= (degree + 1)²``.
     dirs : (N, 3) float
         Unit viewing directions (from the camera centre to the Gaussian).
+    clamp : bool
+        False: ``Σ_k coeffs_k Y_k(dir) + 0.5`` without the ``max(·, 0)``.
 
     Returns
     -------
@@ -65,4 +67,5 @@ def eval_sh(degree: int, coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tens
     if coeffs.shape[1] < k:
         raise ValueError(f"eval_sh: degree {degree} needs {k} coefficients, got {coeffs.shape[1]}")
     basis = sh_basis(degree, dirs)
-    return torch.clamp_min(torch.einsum("nk,nkc->nc", basis, coeffs[:, :k]) + 0.5, 0.0)
+    values = torch.einsum("nk,nkc->nc", basis, coeffs[:, :k]) + 0.5
+    return torch.clamp_min(values, 0.0) if clamp else values

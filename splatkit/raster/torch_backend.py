@@ -54,6 +54,36 @@ def _alpha(opacity: torch.Tensor, falloff: torch.Tensor, inside: torch.Tensor) -
     return torch.where(inside & (alpha >= ALPHA_MIN), alpha, torch.zeros_like(alpha))
 
 
+def _chunk_falloffs(means2d: torch.Tensor, conics: torch.Tensor, bins: TileBins, max_elements: int):
+    """Per chunk of tiles: ``(tiles (T,), gid (T, K), falloff (T, K, P), inside (T, K, P))``, front to back.
+
+    ``gid`` pads each tile's depth-sorted Gaussians to the chunk's longest list (padding slots are
+    not ``inside``); ``falloff = exp(min(power, 0))`` at the tile's ``P = 256`` pixel centres.
+    """
+    device, dtype = means2d.device, means2d.dtype
+    local = torch.arange(TILE * TILE, device=device)
+    pix_dx, pix_dy = (local % TILE).to(dtype) + 0.5, (local // TILE).to(dtype) + 0.5
+    for t0, t1, k_max in _chunks(bins.tile_ranges, max_elements):
+        if k_max == 0:
+            continue
+        tiles = torch.arange(t0, t1, device=device)
+        start = bins.tile_ranges[t0:t1]
+        count = bins.tile_ranges[t0 + 1 : t1 + 1] - start
+        slot = torch.arange(k_max, device=device)
+        valid = slot[None, :] < count[:, None]  # (T, K)
+        index = torch.where(valid, start[:, None] + slot[None, :], torch.zeros_like(valid, dtype=torch.long))
+        gid = bins.gaussian_ids[index]  # (T, K)
+
+        px = ((tiles % bins.tiles_x) * TILE).to(dtype)[:, None] + pix_dx[None, :]  # (T, P)
+        py = ((tiles // bins.tiles_x) * TILE).to(dtype)[:, None] + pix_dy[None, :]
+        dx = px[:, None, :] - means2d[gid, 0][:, :, None]  # (T, K, P)
+        dy = py[:, None, :] - means2d[gid, 1][:, :, None]
+        a, b, c = conics[gid, 0][..., None], conics[gid, 1][..., None], conics[gid, 2][..., None]
+        power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+        inside = valid[..., None] & (power <= 0) & (power >= POWER_MIN)
+        yield tiles, gid, torch.exp(torch.clamp_max(power, 0.0)), inside
+
+
 def composite(
     means2d: torch.Tensor,
     conics: torch.Tensor,
@@ -114,28 +144,7 @@ def composite(
         out_extra = torch.zeros(n_tiles, n_pix, extra_values.shape[1], device=device, dtype=dtype)
         out_extra_alpha = torch.zeros(n_tiles, n_pix, device=device, dtype=dtype)
 
-    local = torch.arange(n_pix, device=device)
-    pix_dx, pix_dy = (local % TILE).to(dtype) + 0.5, (local // TILE).to(dtype) + 0.5
-    for t0, t1, k_max in _chunks(bins.tile_ranges, max_elements):
-        if k_max == 0:
-            continue
-        tiles = torch.arange(t0, t1, device=device)
-        start = bins.tile_ranges[t0:t1]
-        count = bins.tile_ranges[t0 + 1 : t1 + 1] - start
-        slot = torch.arange(k_max, device=device)
-        valid = slot[None, :] < count[:, None]  # (T, K)
-        index = torch.where(valid, start[:, None] + slot[None, :], torch.zeros_like(valid, dtype=torch.long))
-        gid = bins.gaussian_ids[index]  # (T, K)
-
-        px = ((tiles % bins.tiles_x) * TILE).to(dtype)[:, None] + pix_dx[None, :]  # (T, P)
-        py = ((tiles // bins.tiles_x) * TILE).to(dtype)[:, None] + pix_dy[None, :]
-        dx = px[:, None, :] - means2d[gid, 0][:, :, None]  # (T, K, P)
-        dy = py[:, None, :] - means2d[gid, 1][:, :, None]
-        a, b, c = conics[gid, 0][..., None], conics[gid, 1][..., None], conics[gid, 2][..., None]
-        power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
-        inside = valid[..., None] & (power <= 0) & (power >= POWER_MIN)
-        falloff = torch.exp(torch.clamp_max(power, 0.0))
-
+    for tiles, gid, falloff, inside in _chunk_falloffs(means2d, conics, bins, max_elements):
         weights = _weights(_alpha(opacities[gid], falloff, inside))  # (T, K, P)
         out = out.index_put((tiles,), torch.einsum("tkp,tkc->tpc", weights, colors[gid]))
         out_alpha = out_alpha.index_put((tiles,), weights.sum(1))
@@ -153,6 +162,53 @@ def composite(
     if not main:
         results[:2] = [None, None]
     return tuple(results)
+
+
+@torch.no_grad()
+def blend_weights(
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    bins: TileBins,
+    width: int,
+    height: int,
+    max_elements: int = 1 << 24,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The compositing weights ``w = α_i T_i`` of every (pixel, Gaussian) pair that contributes.
+
+    With the geometry and opacities fixed, :func:`composite`'s image is linear in the colours:
+    ``image[p] = Σ_i w[p, i] colors[i] + (1 - Σ_i w[p, i]) background``.
+
+    Parameters
+    ----------
+    means2d, conics, opacities, bins, width, height, max_elements
+        As :func:`composite`.
+
+    Returns
+    -------
+    pixels : (nnz,) int64
+        Row-major pixel index ``row * width + column``.
+    gaussians : (nnz,) int64
+        Gaussian index.
+    weights : (nnz,) float
+        Positive weights in the inputs' dtype, one per pair.
+    """
+    device = means2d.device
+    pixels, gaussians, weights = [], [], []
+    local = torch.arange(TILE * TILE, device=device)
+    for tiles, gid, falloff, inside in _chunk_falloffs(means2d, conics, bins, max_elements):
+        w = _weights(_alpha(opacities[gid], falloff, inside))  # (T, K, P)
+        t, k, p = torch.nonzero(w > 0, as_tuple=True)
+        column = (tiles[t] % bins.tiles_x) * TILE + local[p] % TILE
+        row = (tiles[t] // bins.tiles_x) * TILE + local[p] // TILE
+        in_image = (column < width) & (row < height)
+        pixels.append((row * width + column)[in_image])
+        gaussians.append(gid[t, k][in_image])
+        weights.append(w[t, k, p][in_image])
+    if not pixels:
+        empty = torch.zeros(0, dtype=torch.int64, device=device)
+        return empty, empty.clone(), means2d.new_zeros(0)
+    return torch.cat(pixels), torch.cat(gaussians), torch.cat(weights)
 
 
 def _untile(x: torch.Tensor, bins: TileBins, width: int, height: int) -> torch.Tensor:

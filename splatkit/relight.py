@@ -45,6 +45,7 @@ from splatkit.cameras import Camera
 from splatkit.gaussians import SH_C0, Gaussians
 from splatkit.raster import blend_weights, camera_tensors, rasterize, view_directions
 from splatkit.raster.sh import eval_sh
+from splatkit.raster.sparse import sparse_product
 from splatkit.train import torch_threads
 
 RelightMode = Literal["none", "affine", "gain", "sh"]
@@ -186,23 +187,6 @@ def total_variation(params: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
     return (diff.sum(dim=1) if diff.ndim == 2 else diff).mean()
 
 
-class _Product(torch.autograd.Function):
-    """``matrix @ x`` of a scipy CSR matrix and a dense (N, C) tensor; the backward is ``matrix.T @ grad``.
-
-    Single-threaded scipy products, each output a sum in a fixed order: the same bits on any thread count.
-    """
-
-    @staticmethod
-    def forward(ctx, x, matrix):
-        ctx.matrix = matrix
-        return torch.from_numpy(matrix @ x.detach().cpu().numpy()).to(x.device)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad):
-        return torch.from_numpy(ctx.matrix.T @ grad.detach().cpu().numpy()).to(grad.device), None
-
-
 class FrozenViews:
     """Renders of a model whose geometry and opacities are frozen, as functions of its colours.
 
@@ -232,7 +216,7 @@ class FrozenViews:
         """(3, H, W) image of view ``b`` with per-Gaussian ``colors`` (N, 3) (clamped already); differentiable."""
         matrix, _ = self._view(b)
         cam = self.cameras[b]
-        return _Product.apply(colors, matrix).T.reshape(3, cam.height, cam.width)
+        return sparse_product(matrix, colors).T.reshape(3, cam.height, cam.width)
 
     def _view(self, b: int) -> tuple:
         if b not in self._views:

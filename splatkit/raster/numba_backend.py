@@ -824,9 +824,10 @@ def blend_weights(
                np.empty((height, width), np.int32), np.zeros((height, width), np.int32))
     with numba.parallel_chunksize(1):
         _forward_kernel(*arrays, *common, False, _falloff_buffer(0, npd), True, weights, *outputs)
+    local_gids, live_ranges, packed_boxes = common[2], common[3], common[10]
     pixels, gaussians, values = np.empty(cells, np.int64), np.empty(cells, np.int64), np.empty(cells)
-    count = _weight_entries(common[2], live_gids, common[3], bins.tiles_x, width, height, common[10], falloff_offsets,
-                            weights, pixels, gaussians, values)
+    count = _weight_entries(local_gids, live_gids, live_ranges, bins.tiles_x, width, height, packed_boxes,
+                            falloff_offsets, weights, pixels, gaussians, values)
     return (torch.from_numpy(pixels[:count].copy()), torch.from_numpy(gaussians[:count].copy()),
             torch.from_numpy(values[:count].astype(npd)))
 

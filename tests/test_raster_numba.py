@@ -569,7 +569,7 @@ def test_blend_weights_are_the_linear_map_from_colours_to_the_image(size):
 
 @pytest.mark.parametrize("backend", ["torch", "numba"])
 def test_blend_weights_front_door_reproduces_the_render(backend):
-    from splatkit.raster import blend_weights, camera_tensors, view_directions
+    from splatkit.raster import blend_weights, camera_tensors, project_view, view_directions
     from splatkit.raster.sh import eval_sh
 
     g, cam = scene(width=37, height=23, seed=2)
@@ -580,5 +580,7 @@ def test_blend_weights_front_door_reproduces_the_render(backend):
         colors = eval_sh(g.sh_degree, g.sh, view_directions(g.means, center)).numpy()
         rgb = rasterize(g, cam, backend=backend).rgb.numpy()
     np.testing.assert_allclose((matrix @ colors).T.reshape(3, cam.height, cam.width), rgb, atol=1e-5)
+    reused = blend_weights(g, cam, backend=backend, geometry=project_view(g, cam, backend=backend))
+    assert (reused != matrix).nnz == 0
     empty = blend_weights(Gaussians.empty(), cam, backend=backend)
     assert empty.shape == (cam.width * cam.height, 0) and empty.nnz == 0

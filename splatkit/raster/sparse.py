@@ -23,10 +23,8 @@ configure_numba()
 
 __all__ = ["sparse_product"]
 
-_JIT = dict(cache=True, fastmath=False, nogil=True)
 
-
-@njit(parallel=True, **_JIT)
+@njit(parallel=True, cache=True, fastmath=False, nogil=True)
 def _product_kernel(indptr, indices, data, x, out):
     """``out = W @ x`` for CSR ``W`` and dense ``x`` (N, C); ``out`` (P, C) is overwritten."""
     n_cols = x.shape[1]
@@ -40,7 +38,7 @@ def _product_kernel(indptr, indices, data, x, out):
                 out[row, c] += weight * x[col, c]
 
 
-@njit(**_JIT)
+@njit(cache=True, fastmath=False, nogil=True)
 def _transpose_product_kernel(indptr, indices, data, grad, out):
     """``out += W.T @ grad`` for CSR ``W`` and dense ``grad`` (P, C), row by row in storage order."""
     n_cols = grad.shape[1]

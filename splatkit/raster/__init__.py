@@ -92,8 +92,8 @@ class RenderOutput:
 class ViewGeometry:
     """The screen-space Gaussians of one camera and their tile bins, for training with frozen geometry.
 
-    The change-only fine-tune and the relighting fit train colours or change channels of Gaussians
-    whose means, rotations and scales do not move: :func:`project_view` once per camera, then
+    The change-only fine-tune trains the change channels of Gaussians whose means, rotations and
+    scales do not move (:func:`blend_weights` takes one too): :func:`project_view` once per camera, then
     ``rasterize(..., geometry=...)`` at every step skips the projection and the binning (the same
     outputs and gradients, bit for bit; tested).
 
@@ -350,8 +350,8 @@ def project_view(gaussians: Gaussians, camera: Camera, *, backend: str = "auto")
 class ViewGeometries:
     """Each view's :func:`project_view` of a model whose geometry stays fixed, computed on its first use.
 
-    The change-only fine-tune and the relighting fit render every view many times with the same
-    means, rotations and scales: ``geometries.get(key, gaussians, camera)`` projects and bins on
+    The change-only fine-tune renders every view many times with the same means, rotations and
+    scales: ``geometries.get(key, gaussians, camera)`` projects and bins on
     the first call for ``key`` and returns the same :class:`ViewGeometry` after.
 
     Parameters

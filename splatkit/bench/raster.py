@@ -206,25 +206,21 @@ def pair_counts(width: int, height: int, n: int) -> dict:
     from splatkit.raster.projection import bin_gaussians, project_gaussians
 
     @njit(cache=False)
-    def count(m, cn, o, xo, gids, tr, tiles_x, width, height):
+    def count(m, cn, o, xo, footprints, boxes, gids, tr, tiles_x, width, height, span_min_width):
+        # The forward kernel's walk (its box, row spans and stopping rules) with counters in
+        # place of the compositing.
         evaluated = incl = x_incl = 0
         for t in range(len(tr) - 1):
-            tx0, ty0 = (t % tiles_x) * 16, (t // tiles_x) * 16
-            tw, th = min(16, width - tx0), min(16, height - ty0)
+            tx0, ty0, tw, th = nb._tile_origin(t, tiles_x, width, height)
             T, xT = np.ones(tw * th), np.ones(tw * th)
             done, x_done = np.zeros(tw * th, np.bool_), np.zeros(tw * th, np.bool_)
             for k in range(tr[t], tr[t + 1]):
                 q = gids[k]
                 a, b, c = cn[q, 0], cn[q, 1], cn[q, 2]
-                two_level, ex, ey = nb._footprint(a, b, c, max(o[q], xo[q]), 1e-7)
-                if ex < 0:
-                    continue
-                y0, y1 = nb._span(m[q, 1] - ey, m[q, 1] + ey, ty0, th)
+                y0, y1, bx0, bx1 = nb._tile_box(boxes, q, tx0, ty0, tw, th)
                 for ly in range(y0, y1):
                     dy = ty0 + ly + 0.5 - m[q, 1]
-                    x0, x1 = (
-                        (0, tw) if ex == np.inf else nb._row_span(a, b, c, two_level, m[q, 0], dy, tx0, tw)
-                    )
+                    x0, x1 = nb._row_span(footprints, q, m[q, 0], dy, tx0, bx0, bx1, span_min_width)
                     for lx in range(x0, x1):
                         p = ly * tw + lx
                         if done[p] and x_done[p]:
@@ -263,16 +259,25 @@ def pair_counts(width: int, height: int, n: int) -> dict:
         )
         bins = bin_gaussians(p, width, height)
         xo = change_stream(g, camera).opacities.double()
+    means2d, conics = p.means2d.numpy(), p.conics.numpy()
+    opacities, x_opacities = g.opacities.double().numpy(), xo.numpy()
+    footprints = np.empty((means2d.shape[0], 5))
+    boxes = np.empty((means2d.shape[0], 4), np.int64)
+    nb._footprints_kernel(means2d, conics, opacities, x_opacities, True, True, np.finfo(np.float64).eps,
+                          footprints, boxes)
     evaluated, incl, x_incl = count(
-        p.means2d.numpy(),
-        p.conics.numpy(),
-        g.opacities.double().numpy(),
-        xo.numpy(),
+        means2d,
+        conics,
+        opacities,
+        x_opacities,
+        footprints,
+        boxes,
         bins.gaussian_ids.numpy(),
         bins.tile_ranges.numpy(),
         bins.tiles_x,
         width,
         height,
+        nb.SPAN_MIN_WIDTH,
     )
     return {
         "intersections": int(len(bins.gaussian_ids)),

@@ -369,7 +369,7 @@ def _fit(gaussians, views, config, *, extent, progress, callback) -> FitResult:
         out = rasterize(
             g, view.camera, background=background, sh_degree=sh_degree,
             extra={"change": change_stream(g, view.camera)} if use_change else None, backend=config.backend,
-            check_finite=False, rgb=use_rgb,
+            check_finite=False, rgb=use_rgb, depth=False,
             geometry=None if geometries is None else geometries.get(index, g, view.camera),
         )
         loss = _view_loss(out, view, config.lambda_dssim, device)
@@ -424,7 +424,7 @@ def evaluate(gaussians: Gaussians, views: Sequence[TrainView], *, background=(0.
     bg = torch.tensor(background, dtype=torch.float32, device=gaussians.device)
     psnrs, ssims = [], []
     for view in views:
-        rendered = rasterize(gaussians, view.camera, background=bg, backend=backend).rgb
+        rendered = rasterize(gaussians, view.camera, background=bg, backend=backend, depth=False).rgb
         if rendered is None or view.image is None:
             raise ValueError(f"evaluate: view {view.camera.name!r} has no image to compare with")
         rgb = rendered.clamp(0, 1)

@@ -393,6 +393,41 @@ def test_extra_stream_alone_equals_the_full_render(backend):
         rasterize(g, cam, backend=backend, rgb=False)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_leaving_out_depth_changes_no_bit_of_the_rest(backend, dtype):
+    """``depth=False`` (training) composites three colour channels instead of four: the colour, alpha
+    and change images and every gradient of a loss that does not read depth are the same bits in the
+    numba backend (each channel its own sums); the torch reference's batched products round with the
+    channel count, so there they agree to rounding."""
+    g, cam = scene(n=300, seed=42, dtype=dtype)
+    results = []
+    for depth in (True, False):
+        g2 = g.detach()
+        for t in g2.tensors().values():
+            t.requires_grad_(True)
+        out = rasterize(g2, cam, background=torch.tensor((0.2, 0.5, 0.1), dtype=dtype),
+                        extra={"change": change_stream(g2, cam)}, backend=backend, depth=depth)
+        gen = torch.Generator().manual_seed(5)
+        loss = sum((t * torch.randn(t.shape, generator=gen, dtype=t.dtype)).sum()
+                   for t in (out.rgb, out.alpha, out.extra["change"], out.extra_alpha["change"]))
+        loss.backward()
+        results.append((out, {k: t.grad for k, t in g2.tensors().items()}))
+    (full, g_full), (lean, g_lean) = results
+    tol = dict(rtol=0.0, atol=0.0) if backend == "numba" else dict(rtol=1e-5 if dtype == torch.float32 else 1e-12,
+                                                                      atol=1e-7 if dtype == torch.float32 else 1e-14)
+    assert full.depth is not None and lean.depth is None
+    assert torch.equal(lean.radii, full.radii)
+    pairs = [(lean.rgb, full.rgb), (lean.alpha, full.alpha), (lean.means2d, full.means2d),
+             (lean.extra["change"], full.extra["change"]), (lean.extra_alpha["change"], full.extra_alpha["change"])]
+    pairs += [(g_lean[name], g_full[name]) for name in PARAMS]
+    assert all(float(g_full[name].abs().max()) > 0 for name in PARAMS)
+    for k, (a, b) in enumerate(pairs):
+        torch.testing.assert_close(a, b, **tol, msg=f"output or gradient {k}")
+    empty = rasterize(g.subset(torch.zeros(len(g), dtype=torch.bool)), cam, backend=backend, depth=False)
+    assert empty.depth is None and empty.rgb is not None
+
+
 def test_change_only_backward_skips_geometry_with_equal_gradients():
     """Only the change channels train (the fine-tune): the backward leaves out the geometry gradient,
     and the change gradients equal those of a backward that computes everything, bit for bit."""

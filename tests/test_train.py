@@ -214,3 +214,30 @@ def test_a_model_starting_at_its_budget_keeps_its_oversized_gaussians():
 
     assert largest(fit(init, views, replace(cfg, max_gaussians=len(init)), progress=False)) > 1.0
     assert largest(fit(init, views, cfg, progress=False)) < 1.0  # unbounded: pruned as in 3DGS
+
+
+def test_training_without_the_depth_channel_gives_the_same_model(monkeypatch):
+    """fit renders with ``depth=False`` (its loss reads no depth): the trained model, densification
+    included, is bit for bit the one a fit that composites depth too would give."""
+    import splatkit.train as train
+
+    gt = textured_wall(n_side=12)
+    views = wall_views(gt, n=4, size=(40, 30))
+    init = Gaussians.from_points(gt.means.numpy()[::2], sh_degree=1)
+    cfg = TrainConfig(iterations=40, densify_from=10, densify_every=10, opacity_reset_every=10_000,
+                      sh_degree_every=20, max_sh_degree=1, backend="numba")
+    calls = []
+
+    def counting(*args, **kwargs):
+        calls.append(kwargs["depth"])
+        return rasterize(*args, **kwargs)
+
+    monkeypatch.setattr(train, "rasterize", counting)
+    lean = fit(init, views, cfg, progress=False)
+    monkeypatch.setattr(train, "rasterize", lambda *a, **k: rasterize(*a, **{**k, "depth": True}))
+    full = fit(init, views, cfg, progress=False)
+    assert calls and not any(calls)
+    assert len(lean.gaussians) > len(init)  # densification ran
+    assert lean.losses == full.losses
+    for name, tensor in lean.gaussians.tensors().items():
+        assert torch.equal(tensor, full.gaussians.tensors()[name]), name

@@ -160,17 +160,16 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
             t0 = tick("sh", t0)
             bins = binner(p, cam.width, cam.height)
             t0 = tick("bin", t0)
-            heads = [p.means2d, p.conics, p.depths, colors, opac]
+            heads = [p.means2d, p.conics, colors, opac]
             if stream is not None:
                 heads += [stream.values, stream.opacities]
             leaves = [h.detach().requires_grad_() for h in heads]
-            m2, con, dep, col, op = leaves[:5]
-            xv, xo = (leaves[5], leaves[6]) if stream is not None else (None, None)
-            image, alpha, x_image, _ = numba_backend.composite(
-                m2, con, op, torch.cat([col, dep[:, None]], 1), bins, cam.width, cam.height,
-                torch.cat([bg, bg.new_zeros(1)]), xv, xo)
-            rgb = image[..., :3].permute(2, 0, 1)
-            depth = torch.where(alpha > 1e-6, image[..., 3] / alpha.clamp_min(1e-6), torch.zeros_like(alpha))
+            m2, con, col, op = leaves[:4]
+            xv, xo = (leaves[4], leaves[5]) if stream is not None else (None, None)
+            # As fit renders: the colour channels without the depth channel (rasterize(depth=False)).
+            image, alpha, x_image, _ = numba_backend.composite(m2, con, op, col, bins, cam.width, cam.height, bg,
+                                                               xv, xo)
+            rgb = image.permute(2, 0, 1)
             t0 = tick("composite_fwd", t0)
             rgb_l = rgb.detach().requires_grad_()
             loss = train.photometric_loss(rgb_l, view.image, cfg.lambda_dssim)
@@ -180,7 +179,7 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
             t0 = tick("loss_fwd", t0)
             loss.backward()
             t0 = tick("loss_bwd", t0)
-            outs, grads = [rgb, depth], [rgb_l.grad, torch.zeros_like(depth)]
+            outs, grads = [rgb], [rgb_l.grad]
             if x_image is not None:
                 outs.append(x_image.permute(2, 0, 1))
                 grads.append(x_l.grad)

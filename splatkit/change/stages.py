@@ -101,7 +101,8 @@ def render_views(g: Gaussians, cameras: list[Camera], *, backend="auto", change=
     g = _on_device(g, device)
     rgbs, alphas, changes = [], [], []
     for cam in cameras:
-        out = rasterize(g, cam, extra={"change": change_stream(g, cam)} if change else None, backend=backend)
+        out = rasterize(g, cam, extra={"change": change_stream(g, cam)} if change else None, backend=backend,
+                        depth=False)
         assert out.rgb is not None and out.alpha is not None  # rendered with rgb=True
         rgbs.append(out.rgb.clamp(0, 1).permute(1, 2, 0).cpu().numpy())
         alphas.append(out.alpha.cpu().numpy())

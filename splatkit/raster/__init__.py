@@ -68,7 +68,8 @@ class RenderOutput:
     alpha : (H, W) float
         Accumulated opacity ``1 - T_end``.
     depth : (H, W) float
-        Expected depth ``Σ z_i w_i / alpha`` (0 where ``alpha`` < 1e-6).
+        Expected depth ``Σ z_i w_i / alpha`` (0 where ``alpha`` < 1e-6); None also when rendered
+        with ``depth=False``.
     extra : dict of (E, H, W) float
         One image per extra stream.
     extra_alpha : dict of (H, W) float
@@ -185,6 +186,7 @@ def rasterize(
     backend: str = "auto",
     check_finite: bool = True,
     rgb: bool = True,
+    depth: bool = True,
     geometry: ViewGeometry | None = None,
 ) -> RenderOutput:
     """Render Gaussians into one camera.
@@ -211,6 +213,10 @@ def rasterize(
     rgb : bool
         False: composite only the extra stream; ``rgb``, ``alpha`` and ``depth`` of the output are
         None and the colour SH is not evaluated (change-only training does about half the work).
+    depth : bool
+        False: leave out the expected depth (``depth`` of the output is None). It is composited as
+        a fourth colour channel, so training, whose loss does not read it, composites a quarter
+        fewer channels; ``rgb``, ``alpha`` and every gradient are the same values.
     geometry : ViewGeometry, optional
         This camera's :func:`project_view` of the same Gaussians, reused while their means,
         rotations and scales are frozen (``ValueError`` if they require a gradient, or the camera
@@ -237,7 +243,9 @@ def rasterize(
     if len(gaussians) == 0:
         out = _empty_output(bg, width, height, extra, device, dtype)
         if not rgb:
-            out.rgb = out.alpha = out.depth = None
+            out.rgb = out.alpha = None
+        if not (rgb and depth):
+            out.depth = None
         return out
 
     resolved = resolve_backend(backend, device)
@@ -245,7 +253,7 @@ def rasterize(
         from splatkit.raster.gsplat_backend import render
 
         # gsplat projects, evaluates the SH and bins in its own fused kernels.
-        return render(gaussians, viewmat, K, width, height, bg, degree, extra, rgb=rgb)
+        return render(gaussians, viewmat, K, width, height, bg, degree, extra, rgb=rgb, depth=depth)
     module = importlib.import_module(BACKENDS[resolved])
     if geometry is None:
         projected, bins = _project_and_bin(module, gaussians, viewmat, K, width, height)
@@ -260,21 +268,23 @@ def rasterize(
         colors = module.sh_colors(degree, gaussians.sh_dc, gaussians.sh_rest, gaussians.means, center)
     else:
         colors = eval_sh(degree, gaussians.sh, view_directions(gaussians.means, center))
-    colors_depth = torch.cat([colors, projected.depths[:, None]], dim=1)
-    bg_depth = torch.cat([bg, bg.new_zeros(1)])
+    if rgb and depth:
+        colors = torch.cat([colors, projected.depths[:, None]], dim=1)
+        bg = torch.cat([bg, bg.new_zeros(1)])
     composite = module.composite
 
     (name, stream), = extra.items() if extra else ((None, None),)
     image, alpha, extra_image, extra_alpha = composite(
-        projected.means2d, projected.conics, gaussians.opacities, colors_depth, bins, width, height, bg_depth,
+        projected.means2d, projected.conics, gaussians.opacities, colors, bins, width, height, bg,
         None if stream is None else stream.values, None if stream is None else stream.opacities, main=rgb,
     )
     out = RenderOutput(rgb=None, alpha=None, depth=None, radii=projected.radii, means2d=projected.means2d)
     if rgb:
-        acc_depth = image[..., 3]
         out.rgb = image[..., :3].permute(2, 0, 1)
         out.alpha = alpha
-        out.depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
+        if depth:
+            acc_depth = image[..., 3]
+            out.depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
     if name is not None:
         out.extra[name] = extra_image.permute(2, 0, 1)
         out.extra_alpha[name] = extra_alpha

@@ -68,6 +68,7 @@ def render(
     extra: Mapping[str, Stream],
     *,
     rgb: bool = True,
+    depth: bool = True,
 ) -> RenderOutput:
     """Render one camera with gsplat (called by :func:`~splatkit.raster.rasterize`).
 
@@ -89,6 +90,8 @@ def render(
         At most one extra stream (checked by the front door).
     rgb : bool
         False: render only the extra stream.
+    depth : bool
+        False: leave out the expected depth (``render_mode="RGB"``).
 
     Returns
     -------
@@ -107,12 +110,13 @@ def render(
     if rgb:
         image, alpha, meta = gsplat.rasterization(
             opacities=gaussians.opacities, colors=gaussians.sh[:, : (sh_degree + 1) ** 2], sh_degree=sh_degree,
-            backgrounds=background[None], render_mode="RGB+D", **common)
+            backgrounds=background[None], render_mode="RGB+D" if depth else "RGB", **common)
         alpha = alpha[0, ..., 0]
-        acc_depth = image[0, ..., 3]
         out.rgb = image[0, ..., :3].permute(2, 0, 1)
         out.alpha = alpha
-        out.depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
+        if depth:
+            acc_depth = image[0, ..., 3]
+            out.depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
         metas.append(meta)
     for name, stream in extra.items():
         values, alpha_extra, meta = gsplat.rasterization(

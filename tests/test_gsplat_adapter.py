@@ -169,6 +169,18 @@ def test_argument_mapping(fake_gsplat):
     torch.testing.assert_close(change["colors"], stream.values.detach())
 
 
+def test_without_depth_the_colour_call_renders_rgb_alone(fake_gsplat):
+    g = scene()
+    cam = camera()
+    full = rasterize(g, cam, backend="gsplat")
+    lean = rasterize(g, cam, backend="gsplat", depth=False)
+    colour = fake_gsplat[-1]
+    assert colour["render_mode"] == "RGB"
+    assert lean.depth is None and full.depth is not None
+    torch.testing.assert_close(lean.rgb, full.rgb)
+    torch.testing.assert_close(lean.alpha, full.alpha)
+
+
 def test_sh_degree_below_the_stored_one_slices_the_coefficients(fake_gsplat):
     g = scene()
     rasterize(g, camera(), sh_degree=0, backend="gsplat")

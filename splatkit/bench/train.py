@@ -167,8 +167,8 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
             m2, con, col, op = leaves[:4]
             xv, xo = (leaves[4], leaves[5]) if stream is not None else (None, None)
             # As fit renders: the colour channels without the depth channel (rasterize(depth=False)).
-            image, alpha, x_image, _ = numba_backend.composite(m2, con, op, col, bins, cam.width, cam.height, bg,
-                                                               xv, xo)
+            image, _, x_image, _ = numba_backend.composite(m2, con, op, col, bins, cam.width, cam.height, bg,
+                                                           xv, xo)
             rgb = image.permute(2, 0, 1)
             t0 = tick("composite_fwd", t0)
             rgb_l = rgb.detach().requires_grad_()

@@ -176,6 +176,11 @@ def change_stream(gaussians: Gaussians, camera: Camera, sh_degree: int | None = 
     return Stream(values, torch.sigmoid(change_logits))
 
 
+def expected_depth(weighted_depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """``Σ z_i w_i / alpha`` from the composited depth channel, (H, W); 0 where ``alpha`` < 1e-6."""
+    return torch.where(alpha > 1e-6, weighted_depth / alpha.clamp_min(1e-6), torch.zeros_like(weighted_depth))
+
+
 def rasterize(
     gaussians: Gaussians,
     camera: Camera,
@@ -283,8 +288,7 @@ def rasterize(
         out.rgb = image[..., :3].permute(2, 0, 1)
         out.alpha = alpha
         if depth:
-            acc_depth = image[..., 3]
-            out.depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
+            out.depth = expected_depth(image[..., 3], alpha)
     if name is not None:
         out.extra[name] = extra_image.permute(2, 0, 1)
         out.extra_alpha[name] = extra_alpha

@@ -36,7 +36,7 @@ import torch
 
 from splatkit.errors import ConfigError
 from splatkit.gaussians import Gaussians
-from splatkit.raster import RenderOutput, Stream
+from splatkit.raster import RenderOutput, Stream, expected_depth
 from splatkit.raster.projection import DILATION, NEAR_PLANE, SIGMA_EXTENT
 
 INSTALL_HINT = ("install it with `pip install splatkit-cd[gpu]` on a machine with CUDA and a CUDA build of "
@@ -115,8 +115,7 @@ def render(
         out.rgb = image[0, ..., :3].permute(2, 0, 1)
         out.alpha = alpha
         if depth:
-            acc_depth = image[0, ..., 3]
-            out.depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
+            out.depth = expected_depth(image[0, ..., 3], alpha)
         metas.append(meta)
     for name, stream in extra.items():
         values, alpha_extra, meta = gsplat.rasterization(

@@ -44,6 +44,8 @@ changes *how* they are evaluated:
 * **Load balance**: tiles differ in cost by orders of magnitude (sky vs clutter), so the kernels
   run under ``numba.parallel_chunksize(1)`` (dynamic, one tile at a time) instead of numba's
   default static split.
+* **Channel counts are compile-time constants** (:func:`_channel_token`): the per-pixel loops over
+  the colour and extra channels are unrolled in one specialisation per count.
 
 Precision follows the reference exactly where it decides something: ``power``, ``exp`` and ``α``
 are computed in the inputs' dtype (float32 on the production path, float64 in gradchecks; the
@@ -287,8 +289,8 @@ _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 @njit(parallel=True, **_JIT)
 def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids, tile_ranges,
                     tiles_x, pix_x, pix_y, background, consts, footprints, boxes, falloff_offsets, span_min_width,
-                    save_falloffs, falloffs, save_weights, weights, image, alpha, x_image, x_alpha, t_end, x_t_end,
-                    n_stop, x_n_stop):
+                    channels, x_channels, save_falloffs, falloffs, save_weights, weights, image, alpha, x_image,
+                    x_alpha, t_end, x_t_end, n_stop, x_n_stop):
     """Front-to-back compositing of every tile; writes the outputs in place.
 
     Parameters
@@ -309,6 +311,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         :func:`_footprints_kernel` of the packed Gaussians.
     span_min_width : int
         Boxes at most this wide are walked whole (:data:`SPAN_MIN_WIDTH`, :func:`_row_span`).
+    channels, x_channels : tuple
+        Of ``C`` and ``E`` elements (:func:`_channel_token`): the channel counts as compile-time constants.
     falloff_offsets (I + 1,) int64, save_falloffs : bool, falloffs (falloff_offsets[-1],) dtype
         Where ``save_falloffs``, every ``exp(power)`` evaluated (-1 where ``power`` is out of range,
         the backward's test) is stored in the block of its intersection (cells of its tile box,
@@ -325,7 +329,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         Gaussian at which the pixel stopped (the list's length when it never did).
     """
     height, width = alpha.shape
-    n_ch, n_x = colors.shape[1], x_values.shape[1]
+    n_ch, n_x = len(channels), len(x_channels)
     half, power_min, alpha_max = consts[_HALF], consts[_POWER_MIN], consts[_ALPHA_MAX]
     alpha_min, t_min, one = consts[_ALPHA_MIN], consts[_T_MIN], consts[_ONE]
     n_tiles = tile_ranges.shape[0] - 1
@@ -432,8 +436,8 @@ _G_COLORS = 7
 @njit(parallel=True, **_JIT)
 def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids,
                      tile_ranges, tiles_x, pix_x, pix_y, background, consts, footprints, boxes,
-                     falloff_offsets, span_min_width, falloffs, t_end, x_t_end, n_stop, x_n_stop, grad_image,
-                     grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
+                     falloff_offsets, span_min_width, channels, x_channels, falloffs, t_end, x_t_end, n_stop,
+                     x_n_stop, grad_image, grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
     """Back-to-front gradients of every tile into ``grad_isect`` (I, 7 + C + E) float64.
 
     Each tile zeroes its own rows first, so the buffer may hold anything on entry (it is reused).
@@ -452,7 +456,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
     (g·c_i)``. Then ``α = min(0.99, o·G)``, ``G = exp(power)``, ``power = -½(a dx² + c dy²) - b dx dy``.
     """
     height, width = t_end.shape
-    n_ch, n_x = colors.shape[1], x_values.shape[1]
+    n_ch, n_x = len(channels), len(x_channels)
     alpha_max, alpha_min, one = consts[_ALPHA_MAX], consts[_ALPHA_MIN], consts[_ONE]
     n_tiles = tile_ranges.shape[0] - 1
     for tile in prange(n_tiles):
@@ -475,6 +479,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
         g_img = np.empty((n_pix, n_ch))
         g_x_img = np.zeros((n_pix, n_x))
         g_col = np.empty(n_ch + n_x)
+        col = np.empty(n_ch + n_x)  # the current Gaussian's values in float64, out of the pixel loop
         last = 0
         for ly in range(th):
             for lx in range(tw):
@@ -505,6 +510,10 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
             a64, b64, c64 = np.float64(a), np.float64(b), np.float64(c)
             g_mx = g_my = g_a = g_b = g_c = g_o = g_xo = 0.0
             g_col[:] = 0.0
+            for ch in range(n_ch):
+                col[ch] = colors[g, ch]
+            for ch in range(n_x):
+                col[n_ch + ch] = x_values[g, ch]
             y0, y1, bx0, bx1 = _tile_box(boxes, g, tx0, ty0, tw, th)
             cell0 = falloff_offsets[k] - y0 * (bx1 - bx0) - bx0
             for ly in range(y0, y1):
@@ -534,7 +543,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                             w = np.float64(al) * t_front
                             g_dot_c = 0.0
                             for ch in range(n_ch):
-                                g_dot_c += g_img[p, ch] * np.float64(colors[g, ch])
+                                g_dot_c += g_img[p, ch] * col[ch]
                                 g_col[ch] += w * g_img[p, ch]
                             g_al = t_front * g_dot_c - behind[p] * inv_keep
                             behind[p] += w * g_dot_c
@@ -551,7 +560,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                             w = np.float64(al) * t_front
                             g_dot_c = 0.0
                             for ch in range(n_x):
-                                g_dot_c += g_x_img[p, ch] * np.float64(x_values[g, ch])
+                                g_dot_c += g_x_img[p, ch] * col[n_ch + ch]
                                 g_col[n_ch + ch] += w * g_x_img[p, ch]
                             g_al = t_front * g_dot_c - x_behind[p] * inv_keep
                             x_behind[p] += w * g_dot_c
@@ -622,6 +631,14 @@ def _np(x: torch.Tensor, dtype=None) -> np.ndarray:
     return np.ascontiguousarray(x.cpu().numpy())
 
 
+def _channel_token(n: int) -> tuple[int, ...]:
+    """``n`` zeros: the kernels take a channel count as the length of a tuple, which numba types as a
+    constant (one compiled specialisation per count, ~9 s once, then cached), so the per-pixel channel
+    loops are unrolled; read from an array's shape, the count left them as runtime loops, and a
+    forward plus backward took 1.07-1.10x as long (benchmarks/README.md, "Speed diagnostics")."""
+    return (0,) * int(n)
+
+
 def _prepare(means2d, conics, opacities, colors, x_opacities, x_values, gids, tile_ranges, tiles_x, width, height,
              has_main, has_extra, background):
     """What both kernels read: the packed Gaussians of the live intersections and the shared arguments.
@@ -629,7 +646,7 @@ def _prepare(means2d, conics, opacities, colors, x_opacities, x_values, gids, ti
     Returns ``(npd, arrays, live_gids, falloff_offsets, common)``: the numpy dtype, the packed
     ``(means2d, conics, opacities, colors, x_opacities, x_values)``, the live intersections'
     Gaussians in the model's numbering, their blocks of saved cells, and the arguments from
-    ``has_main`` to ``span_min_width`` of :func:`_forward_kernel` (``falloff_offsets`` among them;
+    ``has_main`` to ``x_channels`` of :func:`_forward_kernel` (``falloff_offsets`` among them;
     ``background`` (C,) float64 is one of them).
     """
     npd = torch.empty(0, dtype=means2d.dtype).numpy().dtype
@@ -650,7 +667,8 @@ def _prepare(means2d, conics, opacities, colors, x_opacities, x_values, gids, ti
     arrays = tuple(np.take(a, order, axis=0) for a in arrays)
     footprints, boxes = np.take(footprints, order, axis=0), np.take(boxes, order, axis=0)
     common = (has_main, has_extra, local_gids, live_ranges, tiles_x, pix_x, pix_y, background,
-              _constants(npd), footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH))
+              _constants(npd), footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH),
+              _channel_token(colors.shape[1]), _channel_token(x_values.shape[1]))
     return npd, arrays, live_gids, falloff_offsets, common
 
 

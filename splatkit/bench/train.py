@@ -327,7 +327,8 @@ def _against_baseline(instance, counts, *, steps, repeats, model, change, out, c
                                        if row["n"] == n and row["mode"] == which) for which in ("current", code)}
         speed_ups.append({"n": n, "current_ms": ms["current"], "baseline_ms": ms[code],
                           "speed_up": ms[code] / ms["current"]})
-    meta = {**doc["meta"], "command": command, "baseline": {"rev": rev, "commit": commit}, "rounds": rounds}
+    meta = {**doc["meta"], "command": command, "instance": str(instance), "baseline": {"rev": rev, "commit": commit},
+            "rounds": rounds}
     out_doc = {**doc, "meta": meta, "results": results, "speed_ups": speed_ups}
     if out is not None:
         stem = Path(out)

@@ -635,7 +635,8 @@ def _channel_token(n: int) -> tuple[int, ...]:
     """``n`` zeros: the kernels take a channel count as the length of a tuple, which numba types as a
     constant (one compiled specialisation per count, ~9 s once, then cached), so the per-pixel channel
     loops are unrolled; read from an array's shape, the count left them as runtime loops, and a
-    forward plus backward took 1.07-1.10x as long (benchmarks/README.md, "Speed diagnostics")."""
+    training step took 1.05x (reference) and 1.09x (change stage) as long (benchmarks/README.md,
+    "Training step against a baseline revision")."""
     return (0,) * int(n)
 
 

@@ -25,9 +25,12 @@ def add_arguments(parser) -> None:
 
 
 def command_line(args) -> str:
-    """The ``splatkit bench train`` command recorded with the results (counts, steps, repeats, change, model)."""
+    """The ``splatkit bench train`` command recorded with the results (instance, counts, steps, repeats, ...)."""
+    from splatkit.bench.train import DEFAULT_INSTANCE
+
     return "splatkit bench train " + " ".join(
-        [f"--counts {' '.join(map(str, args.counts))}", f"--steps {args.steps}", f"--repeats {args.repeats}"]
+        ([f"--instance {args.instance}"] if args.instance != DEFAULT_INSTANCE else [])
+        + [f"--counts {' '.join(map(str, args.counts))}", f"--steps {args.steps}", f"--repeats {args.repeats}"]
         + (["--change"] if args.change else []) + ([f"--model {args.model}"] if args.model else [])
         + ([f"--baseline {args.baseline}", f"--rounds {args.rounds}"] if args.baseline else []))
 

@@ -25,6 +25,24 @@ def test_stages_add_up_to_the_step_and_the_files_are_written(tiny_suite, tmp_pat
     assert "| 300 | after |" in (tmp_path / "step.md").read_text()
 
 
+def test_downscale_loads_smaller_views_and_is_recorded(tiny_suite, tmp_path):
+    from argparse import Namespace
+
+    from splatkit.commands.bench.train import command_line
+    from splatkit.datasets.paslcd import load_instance
+
+    instance = tiny_suite / "Tiny" / "Instance_1"
+    full = load_instance(instance).reference[0].camera.size
+    doc = bench_train(instance, [200], steps=2, repeats=1, modes=("after",), downscale=2, out=tmp_path / "half")
+    assert doc["meta"]["size"] == list(load_instance(instance, downscale=2).reference[0].camera.size)
+    assert doc["meta"]["size"][0] < full[0] and doc["meta"]["downscale"] == 2
+    assert doc["meta"]["numba_threads"] >= 1
+    assert f"{doc['meta']['size'][0]}x{doc['meta']['size'][1]}, " in (tmp_path / "half.md").read_text()
+    args = Namespace(instance=str(instance), counts=[200], steps=2, repeats=1, change=False, model=None,
+                     baseline=None, rounds=2, downscale=2.0)
+    assert command_line(args).endswith("--downscale 2")
+
+
 def test_against_a_baseline_revision_alternates_and_tabulates_the_speed_up(tiny_suite, tmp_path):
     doc = bench_train(tiny_suite / "Tiny" / "Instance_1", [200], steps=2, repeats=1, baseline="HEAD", rounds=2,
                       out=tmp_path / "vs")

@@ -34,6 +34,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 import torch
 
@@ -204,7 +205,8 @@ def _stages(g, views, cfg, extent, steps) -> dict[str, float]:
 def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence[int] = DEFAULT_COUNTS, *,
                 steps: int = 20, repeats: int = 3, modes: Sequence[str] = MODES, model: str | os.PathLike | None = None,
                 change: bool = False, out: str | os.PathLike | None = None, command: str | None = None,
-                progress: bool = False, baseline: str | None = None, rounds: int = 2) -> dict[str, Any]:
+                progress: bool = False, baseline: str | None = None, rounds: int = 2,
+                downscale: float = 1.0) -> dict[str, Any]:
     """Time ``fit`` and its stages per step for each Gaussian count and code mode.
 
     Parameters
@@ -235,6 +237,10 @@ def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence
         the median ratios per count.
     rounds : int
         With ``baseline``: rounds of the two codes in alternating order (>= 1).
+    downscale : float
+        Load the views at ``1 / downscale`` of their size (as ``splatkit detect --downscale``; 2 for the
+        suite's 120x68). The compositing threads are numba's (``NUMBA_NUM_THREADS=1`` for a Ray task's
+        one thread), recorded in ``meta``.
 
     Returns
     -------
@@ -249,8 +255,8 @@ def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence
 
     if baseline is not None:
         return _against_baseline(instance, counts, steps=steps, repeats=repeats, model=model, change=change, out=out,
-                                 command=command, progress=progress, rev=baseline, rounds=rounds)
-    loaded = load_instance(instance)
+                                 command=command, progress=progress, rev=baseline, rounds=rounds, downscale=downscale)
+    loaded = load_instance(instance, downscale=downscale)
     views = train_views(loaded.reference)
     stage = "change" if change else "reference"
     cfg = replace(DetectConfig().resolved(loaded).train_config(stage), densify=False, sh_degree_start=3)
@@ -279,7 +285,8 @@ def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence
     meta = {
         "command": command,
         "instance": str(instance), "size": list(loaded.reference[0].camera.size), "stage": stage,
-        "torch": torch.__version__, "cpus": os.cpu_count(),
+        "torch": torch.__version__, "cpus": os.cpu_count(), "downscale": downscale,
+        "numba_threads": numba.get_num_threads(),
     }
     prov = provenance(cfg)
     doc = {"meta": meta, "results": results, "provenance": prov, "git_commit": prov["git_commit"],
@@ -293,7 +300,7 @@ def bench_train(instance: str | os.PathLike = DEFAULT_INSTANCE, counts: Sequence
 
 
 def _against_baseline(instance, counts, *, steps, repeats, model, change, out, command, progress, rev: str,
-                      rounds: int) -> dict[str, Any]:
+                      rounds: int, downscale: float) -> dict[str, Any]:
     """:func:`bench_train` of the current code and of revision ``rev``, ``rounds`` times in alternating order."""
     import tempfile
 
@@ -304,7 +311,9 @@ def _against_baseline(instance, counts, *, steps, repeats, model, change, out, c
         raise ConfigError(f"bench train: rounds must be an integer >= 1; got {rounds!r}")
     argv = ["bench", "train", "--instance", str(Path(instance).resolve()), "--counts", *map(str, counts),
             "--steps", str(steps), "--repeats", str(repeats), "--modes", "after",
-            *(["--model", str(Path(model).resolve())] if model else []), *(["--change"] if change else [])]
+            *(["--model", str(Path(model).resolve())] if model else []), *(["--change"] if change else []),
+            # only where asked for: a revision older than the option takes the rest
+            *(["--downscale", str(downscale)] if downscale != 1 else [])]
     results: list[dict] = []
     doc: dict[str, Any] = {}
     with checkout(rev) as (tree, commit), tempfile.TemporaryDirectory() as tmp:
@@ -341,7 +350,8 @@ def _against_baseline(instance, counts, *, steps, repeats, model, change, out, c
 def markdown(meta, results, speed_ups=None) -> str:
     stage_names = list(results[0]["stages_ms"]) if results else []
     rounds = "round" in (results[0] if results else {})
-    lines = [f"# Training step ({meta['stage']} stage, {meta['size'][0]}x{meta['size'][1]})", "",
+    threads = f", {meta['numba_threads']} numba thread(s)" if "numba_threads" in meta else ""
+    lines = [f"# Training step ({meta['stage']} stage, {meta['size'][0]}x{meta['size'][1]}{threads})", "",
              *([f"Command: `{meta['command']}`", ""] if meta.get("command") else []),
              "| N | code | " + ("round | " if rounds else "") + "fit ms/step | " + " | ".join(stage_names) + " |",
              "|---|---|" + ("---|" if rounds else "") + "---|" + "---|" * len(stage_names)]

@@ -17,6 +17,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     parser.add_argument("--model", default=None, help="a trained PLY instead of the synthetic model")
     parser.add_argument("--change", action="store_true", help="train with the change stream (stage 3)")
+    parser.add_argument("--downscale", type=float, default=1.0,
+                        help="load the views at 1/DOWNSCALE of their size (2: the suite's 120x68); run with "
+                             "NUMBA_NUM_THREADS=1 to time a Ray task's one thread (default: %(default)s)")
     parser.add_argument("--out", default="benchmarks/results/train_step", help="output stem (.json, .md)")
     parser.add_argument("--baseline", metavar="REV", default=None,
                         help="measure the code of git revision REV (a temporary worktree) beside the current code, "
@@ -32,6 +35,7 @@ def command_line(args) -> str:
         ([f"--instance {args.instance}"] if args.instance != DEFAULT_INSTANCE else [])
         + [f"--counts {' '.join(map(str, args.counts))}", f"--steps {args.steps}", f"--repeats {args.repeats}"]
         + (["--change"] if args.change else []) + ([f"--model {args.model}"] if args.model else [])
+        + ([f"--downscale {args.downscale:g}"] if args.downscale != 1 else [])
         + ([f"--baseline {args.baseline}", f"--rounds {args.rounds}"] if args.baseline else []))
 
 
@@ -40,7 +44,7 @@ def run(args) -> int:
 
     bench_train(args.instance, args.counts, steps=args.steps, repeats=args.repeats, modes=args.modes,
                 model=args.model, change=args.change, out=args.out, command=command_line(args), progress=True,
-                baseline=args.baseline, rounds=args.rounds)
+                baseline=args.baseline, rounds=args.rounds, downscale=args.downscale)
     out = Path(args.out)
     print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
     return 0

@@ -44,6 +44,12 @@ changes *how* they are evaluated:
 * **Load balance**: tiles differ in cost by orders of magnitude (sky vs clutter), so the kernels
   run under ``numba.parallel_chunksize(1)`` (dynamic, one tile at a time) instead of numba's
   default static split.
+* **Unsigned indices in the per-pixel loops.** numba wraps a negative signed index (Python's
+  ``a[-1]``): a compare and a select on every array access. The cells' pixel, falloff and column
+  indices and the Gaussian's row are cast to ``np.uint64``, which has no such branch -- the same
+  bits, and a training step at 240x135 runs 1.08x faster (forward 1.13x, backward 1.07x;
+  ``splatkit bench train --baseline``). They are cast where they index, never mixed into arithmetic
+  with signed integers (numba would promote the sum to float64).
 * **Channel counts are compile-time constants** (:func:`_channel_token`): the per-pixel loops over
   the colour and extra channels are unrolled in one specialisation per count.
 
@@ -352,7 +358,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         for k in range(start, end):
             if running == 0:
                 break
-            g = gids[k]
+            g = np.uint64(gids[k])
             mx, my = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
@@ -368,19 +374,20 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                 dy = pix_y[ty0 + ly] - my
                 x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1, span_min_width)
                 for lx in range(x0, x1):
-                    p = ly * tw + lx
+                    p = np.uint64(ly * tw + lx)
+                    cell = np.uint64(cell0 + ly * (bx1 - bx0) + lx)
                     if state[p] == _BOTH_DONE:
                         continue
                     # The reference's expression, operation for operation, in the inputs' dtype.
-                    dx = pix_x[tx0 + lx] - mx
+                    dx = pix_x[np.uint64(tx0 + lx)] - mx
                     power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
                     if power > 0 or power < power_min:
                         if save_falloffs:
-                            falloffs[cell0 + ly * (bx1 - bx0) + lx] = -one  # outside: no falloff
+                            falloffs[cell] = -one  # outside: no falloff
                         continue
                     falloff = math.exp(power)
                     if save_falloffs:
-                        falloffs[cell0 + ly * (bx1 - bx0) + lx] = falloff
+                        falloffs[cell] = falloff
                     if not state[p] & _MAIN_DONE:
                         al = min(alpha_max, o * falloff)
                         if al >= alpha_min:
@@ -396,7 +403,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                                 acc_w[p] += w
                                 trans[p] = t_new
                                 if save_weights:
-                                    weights[cell0 + ly * (bx1 - bx0) + lx] = w
+                                    weights[cell] = w
                     if not state[p] & _EXTRA_DONE:
                         al = min(alpha_max, xo * falloff)
                         if al >= alpha_min:
@@ -502,7 +509,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                     last = max(last, x_stop[p])
         for k in range(start + last - 1, start - 1, -1):
             local = k - start
-            g = gids[k]
+            g = np.uint64(gids[k])
             mx, my = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
@@ -521,18 +528,17 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                 dy = pix_y[i] - my
                 x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1, span_min_width)
                 for lx in range(x0, x1):
-                    p = ly * tw + lx
+                    p = np.uint64(ly * tw + lx)
                     main = local < stop[p]
                     extra = local < x_stop[p]
                     if not (main or extra):
                         continue
-                    j = tx0 + lx
                     # The falloff the forward saved here (every pixel visited here was visited there),
                     # negative where its power was out of range.
-                    falloff = falloffs[cell0 + ly * (bx1 - bx0) + lx]
+                    falloff = falloffs[np.uint64(cell0 + ly * (bx1 - bx0) + lx)]
                     if falloff < 0:
                         continue
-                    dx = pix_x[j] - mx
+                    dx = pix_x[np.uint64(tx0 + lx)] - mx
                     g_falloff = 0.0
                     if main:
                         raw = o * falloff

@@ -354,6 +354,34 @@ def test_fused_projection_gradcheck():
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_projection_rows_do_not_depend_on_their_block(dtype):
+    """The projection runs in blocks of ``_BLOCK`` Gaussians: any leading subset of the model (blocks
+    falling at other Gaussians, a partial last block) gives the same rows, bit for bit, forward and
+    backward."""
+    from splatkit.raster import numba_project
+
+    n = 3 * numba_project._BLOCK + 5
+    g, cam = scene(n=n, seed=32, dtype=dtype, stack=False)
+    viewmat, K = torch.tensor(cam.world_to_camera, dtype=dtype), torch.tensor(cam.K, dtype=dtype)
+    gen = torch.Generator().manual_seed(3)
+    upstream = [torch.randn(n, 2, generator=gen, dtype=dtype), torch.randn(n, 3, generator=gen, dtype=dtype),
+                torch.randn(n, generator=gen, dtype=dtype)]
+
+    def project(count):
+        inputs = [t[:count].detach().clone().requires_grad_() for t in (g.means, g.quats, g.scales)]
+        p = numba_project.project_gaussians(*inputs, viewmat, K, cam.width, cam.height)
+        loss = sum((out * up[:count]).sum() for out, up in zip((p.means2d, p.conics, p.depths), upstream))
+        loss.backward()
+        return [p.means2d, p.conics, p.depths, p.radii] + [t.grad for t in inputs]
+
+    full = project(n)
+    assert (full[3] > 0).sum() > n // 2  # most Gaussians are on screen: the rows are not trivial
+    for count in (1, numba_project._BLOCK - 1, numba_project._BLOCK + 1, 2 * numba_project._BLOCK):
+        for part, whole in zip(project(count), full):
+            assert torch.equal(part, whole[:count]), count
+
+
 def test_fused_sh_evaluates_rgb_only():
     from splatkit.raster import numba_project
 

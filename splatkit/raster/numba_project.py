@@ -4,23 +4,32 @@ Drop-in equivalents of :func:`splatkit.raster.projection.project_gaussians` and 
 ``eval_sh(degree, sh, normalize(means - center))`` (:mod:`splatkit.raster.sh`).
 
 The numba backend exports both, so the front door uses them on the CPU. The torch versions
-stay the readable reference: these compute the same
-formulas, one Gaussian per loop iteration (``prange``), in float64 internally, cast to the inputs'
-dtype; the backward recomputes the forward's intermediates instead of saving them. Each Gaussian
-writes only its own rows, so the kernels are race-free and deterministic. A Gaussian whose upstream
-gradient is zero (one the view does not render: 15-50% of a trained PASLCD-like model per view) gets
-zero gradient rows without its intermediates being recomputed; the values are the full computation's
-(zeros either way; only the sign of a zero can differ).
+stay the readable reference: these compute the same formulas; the backward recomputes the
+forward's intermediates instead of saving them. Each Gaussian writes only its own rows, so the
+kernels are race-free and deterministic. A Gaussian whose upstream gradient is zero (one the view
+does not render: 15-50% of a trained PASLCD-like model per view) gets zero gradient rows; the
+values are the full computation's (zeros either way; only the sign of a zero can differ).
 
 Why: in torch the projection and the SH are ~60 elementwise ops forward and ~150 backward on
 N-vectors plus batched 3x3 matrix products -- at 30k-80k Gaussians that was 40-70 ms of a step,
 more than the compositing forward. Fused, every Gaussian's numbers stay in registers: the 3x3
-algebra is written out in scalars (a first version with per-task scratch matrices and helper
-functions returning arrays was *slower* than torch -- numba's reference counting of the array
-views dominated), and the kernels read the float32 parameters in place (no float64 copies).
-At 80k Gaussians the projection kernels take ~2 ms forward and ~4 ms backward on 2 cores.
+algebra is written out in scalars (per-task scratch matrices and helper functions returning arrays
+are *slower* than torch -- numba's reference counting of the array views dominates), and the
+kernels read the float32 parameters in place (no float64 copies).
 
-Differences from the torch reference are rounding only (float64 inside instead of float32 op by op);
+**The projection runs in blocks of** ``_BLOCK`` **Gaussians** (``prange`` over blocks). A block's
+parameters are first gathered into rows of one flat array (:func:`_gather_params`), so the
+per-Gaussian loop (:func:`_project_lanes`, :func:`_project_bwd_lanes`) reads and writes contiguous
+lanes at compile-time-constant row offsets, takes the camera as scalars, and has no branch (both
+sides of every case are computed and one is selected): LLVM vectorises it (AVX2), where it cannot
+vectorise a loop over the ``(N, 3)`` rows of the model. On one core, at 32k Gaussians: forward 0.7
+ms, backward 1.2 ms, 4.1x and 3.5x a loop over one Gaussian at a time. The lanes do the same
+operations in the same order (no fast-math), so they give the same bits; a test checks that the
+block a Gaussian falls in changes none of its outputs or gradients.
+
+Precision: the parameters' products among themselves (the rotation, ``M`` and ``Σ``) are in the
+inputs' dtype, as in the torch reference; everything that meets the float64 camera is float64, cast
+to the inputs' dtype at the end. Differences from the torch reference are rounding only;
 ``radii`` come from the same float64 values and can differ from the reference's by one pixel
 where ``3 sqrt(λ_max)`` is within rounding of an integer (only the tile coverage depends on it).
 """
@@ -45,34 +54,85 @@ _JIT = dict(cache=True, fastmath=False, nogil=True)
 _NORM_EPS = 1e-12  # torch.nn.functional.normalize's
 
 
+# Gaussians per block: a block's inputs are gathered into rows (one per field) so that the per-Gaussian
+# loop reads and writes contiguous lanes and LLVM vectorises it (AVX2: 4 float64 / 8 float32 lanes).
+_BLOCK = 64
+# The per-Gaussian loops have no branch: both sides are computed and one is selected. ``error_model``
+# "numpy" drops the division-by-zero check (a branch per division that keeps LLVM from vectorising);
+# every division here has a guarded, non-zero divisor, so no result changes.
+_LANES_JIT = dict(_JIT, error_model="numpy")
+# Rows of a gathered block of Gaussian parameters (in the inputs' dtype).
+_MX, _MY, _MZ, _QW, _QX, _QY, _QZ, _S0, _S1, _S2 = range(10)
+_N_PARAMS = 10
+
+
+@njit(inline="always", **_JIT)
+def _cell(row, j):
+    """Index of lane ``j`` (``np.uint64``) of ``row`` in a flat block: rows ``_BLOCK`` apart, a compile-time
+    constant, so LLVM sees that the rows of one block never overlap (no run-time alias checks)."""
+    return np.uint64(row * _BLOCK) + j
+
+
 @njit(**_JIT)
-def _geometry(means, quats, scales, i, view, k, lims):
-    """Every intermediate of Gaussian ``i``'s projection, as float64 scalars (nothing allocated)."""
-    mx, my, mz = float(means[i, 0]), float(means[i, 1]), float(means[i, 2])
-    px = view[0, 0] * mx + view[0, 1] * my + view[0, 2] * mz + view[0, 3]
-    py = view[1, 0] * mx + view[1, 1] * my + view[1, 2] * mz + view[1, 3]
-    pz = view[2, 0] * mx + view[2, 1] * my + view[2, 2] * mz + view[2, 3]
+def _gather_params(means, quats, scales, lo, m, blk):
+    """Rows ``lo .. lo + m`` of ``means``, ``quats``, ``scales`` into the rows of the flat block ``blk``."""
+    for jj in range(m):
+        i, j = np.uint64(lo + jj), np.uint64(jj)
+        for r in range(3):
+            blk[_cell(_MX + r, j)] = means[i, r]
+            blk[_cell(_S0 + r, j)] = scales[i, r]
+        for r in range(4):
+            blk[_cell(_QW + r, j)] = quats[i, r]
+
+
+@njit(**_JIT)
+def _camera(view, k, lims):
+    """The camera as a tuple of float64 scalars: the per-Gaussian loops keep them in registers (loaded
+    from arrays inside the loop, LLVM would have to assume the output stores change them)."""
+    return (view[0, 0], view[0, 1], view[0, 2], view[0, 3], view[1, 0], view[1, 1], view[1, 2], view[1, 3],
+            view[2, 0], view[2, 1], view[2, 2], view[2, 3], k[0, 0], k[1, 1], k[0, 2], k[1, 2], lims[0], lims[1])
+
+
+@njit(inline="always", **_JIT)
+def _lane(blk, j):
+    """Lane ``j`` of a gathered block: the ``params`` of :func:`_geometry`."""
+    return (blk[_cell(_MX, j)], blk[_cell(_MY, j)], blk[_cell(_MZ, j)],
+            blk[_cell(_QW, j)], blk[_cell(_QX, j)], blk[_cell(_QY, j)], blk[_cell(_QZ, j)],
+            blk[_cell(_S0, j)], blk[_cell(_S1, j)], blk[_cell(_S2, j)])
+
+
+@njit(inline="always", **_LANES_JIT)
+def _geometry(params, cam):
+    """Every intermediate of one Gaussian's projection (scalars in, scalars out: nothing allocated or
+    reference-counted, so the per-Gaussian loops that inline it vectorise).
+
+    The parameters stay in their dtype where they only meet each other (the rotation, ``M`` and
+    ``Σ`` of float32 parameters are float32, as in the torch reference) and everything that meets
+    the float64 camera is float64.
+    """
+    mx, my, mz, qw, qx, qy, qz, s0, s1, s2 = params
+    w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23, fx, fy, _, _, lim_x, lim_y = cam  # W: view matrix
+    px = w00 * mx + w01 * my + w02 * mz + w03
+    py = w10 * mx + w11 * my + w12 * mz + w13
+    pz = w20 * mx + w21 * my + w22 * mz + w23
     in_front = pz > NEAR_PLANE
     zs = pz if in_front else 1.0
-    fx, fy = k[0, 0], k[1, 1]
     ux, uy = px / zs, py / zs
-    tx = zs * min(max(ux, -lims[0]), lims[0])
-    ty = zs * min(max(uy, -lims[1]), lims[1])
+    tx = zs * min(max(ux, -lim_x), lim_x)
+    ty = zs * min(max(uy, -lim_y), lim_y)
     # J = [[fx/z, 0, j02], [0, fy/z, j12]]; T = J W (2 x 3)
     j00, j02, j11, j12 = fx / zs, -fx * tx / (zs * zs), fy / zs, -fy * ty / (zs * zs)
-    t00 = j00 * view[0, 0] + j02 * view[2, 0]
-    t01 = j00 * view[0, 1] + j02 * view[2, 1]
-    t02 = j00 * view[0, 2] + j02 * view[2, 2]
-    t10 = j11 * view[1, 0] + j12 * view[2, 0]
-    t11 = j11 * view[1, 1] + j12 * view[2, 1]
-    t12 = j11 * view[1, 2] + j12 * view[2, 2]
-    qw, qx, qy, qz = float(quats[i, 0]), float(quats[i, 1]), float(quats[i, 2]), float(quats[i, 3])
+    t00 = j00 * w00 + j02 * w20
+    t01 = j00 * w01 + j02 * w21
+    t02 = j00 * w02 + j02 * w22
+    t10 = j11 * w10 + j12 * w20
+    t11 = j11 * w11 + j12 * w21
+    t12 = j11 * w12 + j12 * w22
     qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), _NORM_EPS)
     w, x, y, z = qw / qn, qx / qn, qy / qn, qz / qn
     r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
     r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
     r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-    s0, s1, s2 = float(scales[i, 0]), float(scales[i, 1]), float(scales[i, 2])
     # M = R diag(s); Σ = M Mᵀ (symmetric: six entries)
     m00, m01, m02 = r00 * s0, r01 * s1, r02 * s2
     m10, m11, m12 = r10 * s0, r11 * s1, r12 * s2
@@ -98,24 +158,48 @@ def _geometry(means, quats, scales, i, view, k, lims):
             (m00, m01, m02, m10, m11, m12, m20, m21, m22), (u00, u01, u02, u10, u11, u12), a, b, c)
 
 
-@njit(parallel=True, **_JIT)
-def _project_fwd(means, quats, scales, view, k, lims, width, height, means2d, conics, depths, radii):
-    for i in prange(means.shape[0]):
-        px, py, pz, zs, in_front, _, _, _, _, _, _, _, _, _, _, a, b, c = _geometry(
-            means, quats, scales, i, view, k, lims)
+# Rows of a block of projection outputs (float64, rounded to the dtype when scattered).
+_CON_A, _CON_B, _CON_C, _U, _V, _DEPTH = range(6)
+
+
+@njit(**_LANES_JIT)
+def _project_lanes(blk, m, cam, width, height, out, rad_out):
+    fx, fy, cx, cy = cam[12], cam[13], cam[14], cam[15]
+    for jj in range(m):
+        j = np.uint64(jj)
+        px, py, pz, zs, in_front, _, _, _, _, _, _, _, _, _, _, a, b, c = _geometry(_lane(blk, j), cam)
         det = a * c - b * b
-        ok = in_front and det > 0
+        ok = in_front & (det > 0)
         ds = det if ok else 1.0
-        conics[i, 0], conics[i, 1], conics[i, 2] = c / ds, -b / ds, a / ds
-        u = k[0, 0] * px / zs + k[0, 2]
-        v = k[1, 1] * py / zs + k[1, 2]
-        means2d[i, 0], means2d[i, 1] = u, v
-        depths[i] = pz
+        out[_cell(_CON_A, j)], out[_cell(_CON_B, j)], out[_cell(_CON_C, j)] = c / ds, -b / ds, a / ds
+        u = fx * px / zs + cx
+        v = fy * py / zs + cy
+        out[_cell(_U, j)], out[_cell(_V, j)], out[_cell(_DEPTH, j)] = u, v, pz
         mid = 0.5 * (a + c)
         lam = mid + math.sqrt(max(mid * mid - det, 0.1))
         rad = math.ceil(SIGMA_EXTENT * math.sqrt(lam))
-        on = (u + rad > 0) and (u - rad < width) and (v + rad > 0) and (v - rad < height)
-        radii[i] = np.int32(rad) if (ok and on) else 0
+        on = (u + rad > 0) & (u - rad < width) & (v + rad > 0) & (v - rad < height)
+        rad_out[j] = np.int32(rad) if (ok & on) else np.int32(0)
+
+
+@njit(parallel=True, **_JIT)
+def _project_fwd(means, quats, scales, view, k, lims, width, height, means2d, conics, depths, radii):
+    n, cam = means.shape[0], _camera(view, k, lims)
+    for block in prange((n + _BLOCK - 1) // _BLOCK):
+        lo = block * _BLOCK
+        m = min(n, lo + _BLOCK) - lo
+        blk = np.empty(_N_PARAMS * _BLOCK, means.dtype)
+        out = np.empty(6 * _BLOCK)
+        rad = np.empty(_BLOCK, np.int32)
+        _gather_params(means, quats, scales, lo, m, blk)
+        _project_lanes(blk, m, cam, width, height, out, rad)
+        for jj in range(m):
+            i, j = np.uint64(lo + jj), np.uint64(jj)
+            for r in range(3):
+                conics[i, r] = out[_cell(_CON_A + r, j)]
+            means2d[i, 0], means2d[i, 1] = out[_cell(_U, j)], out[_cell(_V, j)]
+            depths[i] = out[_cell(_DEPTH, j)]
+            radii[i] = rad[j]
 
 
 @njit(**_JIT)
@@ -135,29 +219,26 @@ def _all_zero(values):
     return True
 
 
-@njit(parallel=True, **_JIT)
-def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_means, g_quats, g_scales):
-    fx, fy = k[0, 0], k[1, 1]
-    for i in prange(means.shape[0]):
-        if g_dep[i] == 0.0 and _all_zero(g_m2d[i]) and _all_zero(g_con[i]):  # not rendered: skip (module docstring)
-            _zero_row(g_means, i)
-            _zero_row(g_quats, i)
-            _zero_row(g_scales, i)
-            continue
-        px, py, _, zs, in_front, ux, uy, tx, ty, tt, q, rr, ss, mm, uu, a, b, c = _geometry(
-            means, quats, scales, i, view, k, lims)
+# Rows of a block of upstream gradients (in the dtype) and of parameter gradients (float64).
+_G_U, _G_V, _G_CA, _G_CB, _G_CC, _G_DEPTH = range(6)
+_GM0, _GM1, _GM2, _GQW, _GQX, _GQY, _GQZ, _GS0, _GS1, _GS2 = range(10)
+
+
+@njit(**_LANES_JIT)
+def _project_bwd_lanes(blk, up, m, cam, out):
+    w00, w01, w02, _, w10, w11, w12, _, w20, w21, w22, _, fx, fy, _, _, lx, ly = cam  # W: the view rotation
+    for jj in range(m):
+        j = np.uint64(jj)
+        px, py, _, zs, in_front, ux, uy, tx, ty, tt, q, rr, ss, mm, uu, a, b, c = _geometry(_lane(blk, j), cam)
         t00, t01, t02, t10, t11, t12 = tt
         det = a * c - b * b
-        g0, g1, g2 = float(g_con[i, 0]), float(g_con[i, 1]), float(g_con[i, 2])
-        if in_front and det > 0:
-            inv = 1.0 / det
-            ga, gb, gc = g2 * inv, -g1 * inv, g0 * inv
-            gd = -(g0 * c - g1 * b + g2 * a) * inv * inv
-            ga += gd * c
-            gc += gd * a
-            gb -= 2.0 * b * gd
-        else:
-            ga, gb, gc = g2, -g1, g0
+        g0, g1, g2 = up[_cell(_G_CA, j)], up[_cell(_G_CB, j)], up[_cell(_G_CC, j)]
+        proper = in_front & (det > 0)
+        inv = 1.0 / (det if proper else 1.0)
+        gd = -(g0 * c - g1 * b + g2 * a) * inv * inv
+        ga = g2 * inv + gd * c if proper else g2
+        gb = -g1 * inv - 2.0 * b * gd if proper else -g1
+        gc = g0 * inv + gd * a if proper else g0
         # Σ' = T Σ Tᵀ with ∂L/∂Σ' = [[ga, gb], [0, gc]] (b is read from the upper entry only);
         # S = G + Gᵀ gives ∂L/∂T = S T Σ = S U and ∂L/∂Σ = Tᵀ S T / 2 per side, so ∂L/∂M = Tᵀ S T M.
         s00, s01, s11 = 2.0 * ga, gb, 2.0 * gc
@@ -178,37 +259,35 @@ def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_mea
         gm20, gm21, gm22 = v02 * m00 + v12 * m10 + v22 * m20, v02 * m01 + v12 * m11 + v22 * m21, \
             v02 * m02 + v12 * m12 + v22 * m22
         # T = J W: only J's non-constant entries j00, j02, j11, j12 carry gradient
-        gj00 = gt00 * view[0, 0] + gt01 * view[0, 1] + gt02 * view[0, 2]
-        gj02 = gt00 * view[2, 0] + gt01 * view[2, 1] + gt02 * view[2, 2]
-        gj11 = gt10 * view[1, 0] + gt11 * view[1, 1] + gt12 * view[1, 2]
-        gj12 = gt10 * view[2, 0] + gt11 * view[2, 1] + gt12 * view[2, 2]
+        gj00 = gt00 * w00 + gt01 * w01 + gt02 * w02
+        gj02 = gt00 * w20 + gt01 * w21 + gt02 * w22
+        gj11 = gt10 * w10 + gt11 * w11 + gt12 * w12
+        gj12 = gt10 * w20 + gt11 * w21 + gt12 * w22
         z2, z3 = zs * zs, zs * zs * zs
         g_zs = gj00 * (-fx / z2) + gj02 * (2.0 * fx * tx / z3) + gj11 * (-fy / z2) + gj12 * (2.0 * fy * ty / z3)
         g_tx, g_ty = gj02 * (-fx / z2), gj12 * (-fy / z2)
-        gp0 = gp1 = 0.0
         # t = z_s clamp(p / z_s, ±lim); clamp passes the gradient on [-lim, lim] (as torch.clamp)
-        lx, ly = lims[0], lims[1]
         g_zs += g_tx * min(max(ux, -lx), lx) + g_ty * min(max(uy, -ly), ly)
-        if -lx <= ux <= lx:
-            gp0 += g_tx
-            g_zs -= g_tx * px / zs
-        if -ly <= uy <= ly:
-            gp1 += g_ty
-            g_zs -= g_ty * py / zs
+        in_x, in_y = (-lx <= ux) & (ux <= lx), (-ly <= uy) & (uy <= ly)
+        gp0 = 0.0 + g_tx if in_x else 0.0
+        g_zs = g_zs - g_tx * px / zs if in_x else g_zs
+        gp1 = 0.0 + g_ty if in_y else 0.0
+        g_zs = g_zs - g_ty * py / zs if in_y else g_zs
         # means2d = (fx p0 / z_s + cx, fy p1 / z_s + cy)
-        gu, gv = float(g_m2d[i, 0]), float(g_m2d[i, 1])
+        gu, gv = up[_cell(_G_U, j)], up[_cell(_G_V, j)]
         gp0 += gu * fx / zs
         gp1 += gv * fy / zs
         g_zs -= (gu * fx * px + gv * fy * py) / z2
-        gz = float(g_dep[i]) + (g_zs if in_front else 0.0)
-        for cc in range(3):
-            g_means[i, cc] = view[0, cc] * gp0 + view[1, cc] * gp1 + view[2, cc] * gz
+        gz = up[_cell(_G_DEPTH, j)] + (g_zs if in_front else 0.0)
+        out[_cell(_GM0, j)] = w00 * gp0 + w10 * gp1 + w20 * gz
+        out[_cell(_GM1, j)] = w01 * gp0 + w11 * gp1 + w21 * gz
+        out[_cell(_GM2, j)] = w02 * gp0 + w12 * gp1 + w22 * gz
         # M = R diag(s)
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = rr
         s0, s1, s2 = ss
-        g_scales[i, 0] = gm00 * r00 + gm10 * r10 + gm20 * r20
-        g_scales[i, 1] = gm01 * r01 + gm11 * r11 + gm21 * r21
-        g_scales[i, 2] = gm02 * r02 + gm12 * r12 + gm22 * r22
+        out[_cell(_GS0, j)] = gm00 * r00 + gm10 * r10 + gm20 * r20
+        out[_cell(_GS1, j)] = gm01 * r01 + gm11 * r11 + gm21 * r21
+        out[_cell(_GS2, j)] = gm02 * r02 + gm12 * r12 + gm22 * r22
         g00, g01, g02 = gm00 * s0, gm01 * s1, gm02 * s2
         g10, g11, g12 = gm10 * s0, gm11 * s1, gm12 * s2
         g20, g21, g22 = gm20 * s0, gm21 * s1, gm22 * s2
@@ -218,14 +297,47 @@ def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_mea
         gy = 2 * (-2 * y * g00 + x * g01 + w * g02 + x * g10 + z * g12 - w * g20 + z * g21 - 2 * y * g22)
         gzq = 2 * (-2 * z * g00 - w * g01 + x * g02 + w * g10 - 2 * z * g11 + y * g12 + x * g20 + y * g21)
         # q / max(|q|, eps): at the clamp the map is linear in q
-        if qn <= _NORM_EPS:
-            g_quats[i, 0], g_quats[i, 1], g_quats[i, 2], g_quats[i, 3] = gw / qn, gx / qn, gy / qn, gzq / qn
-        else:
-            dot = w * gw + x * gx + y * gy + z * gzq
-            g_quats[i, 0] = (gw - w * dot) / qn
-            g_quats[i, 1] = (gx - x * dot) / qn
-            g_quats[i, 2] = (gy - y * dot) / qn
-            g_quats[i, 3] = (gzq - z * dot) / qn
+        clamped = qn <= _NORM_EPS
+        dot = w * gw + x * gx + y * gy + z * gzq
+        out[_cell(_GQW, j)] = gw / qn if clamped else (gw - w * dot) / qn
+        out[_cell(_GQX, j)] = gx / qn if clamped else (gx - x * dot) / qn
+        out[_cell(_GQY, j)] = gy / qn if clamped else (gy - y * dot) / qn
+        out[_cell(_GQZ, j)] = gzq / qn if clamped else (gzq - z * dot) / qn
+
+
+@njit(parallel=True, **_JIT)
+def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_means, g_quats, g_scales):
+    n, cam = means.shape[0], _camera(view, k, lims)
+    for block in prange((n + _BLOCK - 1) // _BLOCK):
+        lo = block * _BLOCK
+        m = min(n, lo + _BLOCK) - lo
+        blk = np.empty(_N_PARAMS * _BLOCK, means.dtype)
+        up = np.empty(6 * _BLOCK, g_con.dtype)
+        out = np.empty(10 * _BLOCK)
+        rendered = np.empty(_BLOCK, np.bool_)
+        any_rendered = False
+        for jj in range(m):
+            i, j = np.uint64(lo + jj), np.uint64(jj)
+            up[_cell(_G_U, j)], up[_cell(_G_V, j)] = g_m2d[i, 0], g_m2d[i, 1]
+            up[_cell(_G_CA, j)], up[_cell(_G_CB, j)], up[_cell(_G_CC, j)] = g_con[i, 0], g_con[i, 1], g_con[i, 2]
+            up[_cell(_G_DEPTH, j)] = g_dep[i]
+            rendered[j] = not (g_dep[i] == 0.0 and _all_zero(g_m2d[i]) and _all_zero(g_con[i]))
+            any_rendered |= rendered[j]
+        if any_rendered:
+            _gather_params(means, quats, scales, lo, m, blk)
+            _project_bwd_lanes(blk, up, m, cam, out)
+        for jj in range(m):
+            i, j = np.uint64(lo + jj), np.uint64(jj)
+            if not rendered[j]:  # not rendered: zero rows (module docstring)
+                _zero_row(g_means, i)
+                _zero_row(g_quats, i)
+                _zero_row(g_scales, i)
+                continue
+            for r in range(3):
+                g_means[i, r] = out[_cell(_GM0 + r, j)]
+                g_scales[i, r] = out[_cell(_GS0 + r, j)]
+            for r in range(4):
+                g_quats[i, r] = out[_cell(_GQW + r, j)]
 
 
 def _arrays(viewmat, K, width, height):

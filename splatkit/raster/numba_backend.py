@@ -46,10 +46,10 @@ changes *how* they are evaluated:
   default static split.
 * **Unsigned indices in the per-pixel loops.** numba wraps a negative signed index (Python's
   ``a[-1]``): a compare and a select on every array access. The cells' pixel, falloff and column
-  indices and the Gaussian's row are cast to ``np.uint64``, which has no such branch -- the same
-  bits, and a training step at 240x135 runs 1.08x faster (forward 1.13x, backward 1.07x;
-  ``splatkit bench train --baseline``). They are cast where they index, never mixed into arithmetic
-  with signed integers (numba would promote the sum to float64).
+  indices and the Gaussian's row are cast to ``np.uint64``, which has no such branch: the same
+  bits, fewer instructions per cell (benchmarks/README.md, "Training step against a baseline
+  revision"). They are cast where they index, never mixed into arithmetic with signed integers
+  (numba would promote the sum to float64).
 * **Channel counts are compile-time constants** (:func:`_channel_token`): the per-pixel loops over
   the colour and extra channels are unrolled in one specialisation per count.
 

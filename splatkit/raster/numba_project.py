@@ -22,10 +22,11 @@ parameters are first gathered into rows of one flat array (:func:`_gather_params
 per-Gaussian loop (:func:`_project_lanes`, :func:`_project_bwd_lanes`) reads and writes contiguous
 lanes at compile-time-constant row offsets, takes the camera as scalars, and has no branch (both
 sides of every case are computed and one is selected): LLVM vectorises it (AVX2), where it cannot
-vectorise a loop over the ``(N, 3)`` rows of the model. On one core, at 32k Gaussians: forward 0.7
-ms, backward 1.2 ms, 4.1x and 3.5x a loop over one Gaussian at a time. The lanes do the same
-operations in the same order (no fast-math), so they give the same bits; a test checks that the
-block a Gaussian falls in changes none of its outputs or gradients.
+vectorise a loop over the ``(N, 3)`` rows of the model. In a training step on a trained 32k-Gaussian
+model at 240x135 the projection forward takes about 1 ms against 2.3-3.0 ms one Gaussian at a time
+(``benchmarks/results/train_step_trained_baseline.md``). The lanes do the same operations in the
+same order (no fast-math), so they give the same bits; a test checks that the block a Gaussian falls
+in changes none of its outputs or gradients.
 
 Precision: the parameters' products among themselves (the rotation, ``M`` and ``Σ``) are in the
 inputs' dtype, as in the torch reference; everything that meets the float64 camera is float64, cast

@@ -382,6 +382,35 @@ def test_fused_projection_rows_do_not_depend_on_their_block(dtype):
             assert torch.equal(part, whole[:count]), count
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("degree", [0, 1, 3])
+def test_fused_sh_rows_do_not_depend_on_their_block(dtype, degree):
+    """The SH colours run in blocks of ``_BLOCK`` Gaussians with each lane's sums in a fixed order: any
+    leading subset gives the same colours and gradients, bit for bit, including clamped channels and
+    Gaussians with a zero upstream gradient."""
+    from splatkit.raster import numba_project
+
+    n = 3 * numba_project._BLOCK + 5
+    gen = torch.Generator().manual_seed(4)
+    means, dc = torch.randn(n, 3, generator=gen, dtype=dtype), torch.randn(n, 3, generator=gen, dtype=dtype)
+    rest = 0.3 * torch.randn(n, 15, 3, generator=gen, dtype=dtype)  # degree 3's coefficients
+    center = torch.tensor([0.3, -0.2, -0.1], dtype=torch.float64)
+    upstream = torch.randn(n, 3, generator=gen, dtype=dtype)
+    upstream[::7] = 0.0  # not rendered in this view
+
+    def colours(count):
+        inputs = [t[:count].detach().clone().requires_grad_() for t in (dc, rest, means)]
+        out = numba_project.sh_colors(degree, inputs[0], inputs[1], inputs[2], center)
+        (out * upstream[:count]).sum().backward()
+        return [out] + [t.grad for t in inputs]
+
+    full = colours(n)
+    assert (full[0] == 0).any() and (full[0] > 0).float().mean() > 0.3  # both sides of the clamp
+    for count in (1, numba_project._BLOCK - 1, numba_project._BLOCK + 1, 2 * numba_project._BLOCK):
+        for part, whole in zip(colours(count), full):
+            assert torch.equal(part, whole[:count]), count
+
+
 def test_fused_sh_evaluates_rgb_only():
     from splatkit.raster import numba_project
 

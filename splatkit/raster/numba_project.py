@@ -74,6 +74,13 @@ def _cell(row, j):
     return np.uint64(row * _BLOCK) + j
 
 
+@njit(inline="always", **_JIT)
+def _block_span(block, n):
+    """First Gaussian ``lo`` and count ``m`` of ``block`` of ``n`` Gaussians (the last block may be partial)."""
+    lo = block * _BLOCK
+    return lo, min(n, lo + _BLOCK) - lo
+
+
 @njit(**_JIT)
 def _gather_params(means, quats, scales, lo, m, blk):
     """Rows ``lo .. lo + m`` of ``means``, ``quats``, ``scales`` into the rows of the flat block ``blk``."""
@@ -187,8 +194,7 @@ def _project_lanes(blk, m, cam, width, height, out, rad_out):
 def _project_fwd(means, quats, scales, view, k, lims, width, height, means2d, conics, depths, radii):
     n, cam = means.shape[0], _camera(view, k, lims)
     for block in prange((n + _BLOCK - 1) // _BLOCK):
-        lo = block * _BLOCK
-        m = min(n, lo + _BLOCK) - lo
+        lo, m = _block_span(block, n)
         blk = np.empty(_N_PARAMS * _BLOCK, means.dtype)
         out = np.empty(6 * _BLOCK)
         rad = np.empty(_BLOCK, np.int32)
@@ -310,8 +316,7 @@ def _project_bwd_lanes(blk, up, m, cam, out):
 def _project_bwd(means, quats, scales, view, k, lims, g_m2d, g_con, g_dep, g_means, g_quats, g_scales):
     n, cam = means.shape[0], _camera(view, k, lims)
     for block in prange((n + _BLOCK - 1) // _BLOCK):
-        lo = block * _BLOCK
-        m = min(n, lo + _BLOCK) - lo
+        lo, m = _block_span(block, n)
         blk = np.empty(_N_PARAMS * _BLOCK, means.dtype)
         up = np.empty(6 * _BLOCK, g_con.dtype)
         out = np.empty(10 * _BLOCK)
@@ -393,129 +398,218 @@ def project_gaussians(means, quats, scales, viewmat, K, width, height) -> Projec
 
 
 # ---------------------------------------------------------------------------------------------- SH
-_CHUNK = 512  # Gaussians per parallel task: the SH scratch vectors are allocated once per task
-_C = np.array([C0, C1, *C2, *C3])  # C0, C1, C2[0..4] at 2..6, C3[0..6] at 7..13
+# The SH kernels run in blocks of ``_BLOCK`` Gaussians as the projection does, with the loops turned around:
+# per basis function (and channel), one branch-free loop over the block's lanes, which LLVM vectorises. Each
+# lane adds its terms in the order a loop over one Gaussian's coefficients does (increasing coefficient; the
+# backward's direction gradient channel by channel), so no output depends on the block a Gaussian falls in.
+_N_BASIS = 16  # basis functions up to degree 3
+# Rows of a block of view directions (float64): the unit direction and the length it was divided by.
+_DIR_X, _DIR_Y, _DIR_Z, _DIR_N = range(4)
 
 
-@njit(**_JIT)
-def _basis(degree, x, y, z, out, d):
-    """SH basis values ``out[k]`` and, when ``d`` has rows, their direction derivatives ``d[k, 0..2]``."""
-    c = _C
-    grads = d.shape[0] > 0
-    out[0] = c[0]
-    if grads:
-        for j in range(d.shape[0]):
-            d[j, 0] = d[j, 1] = d[j, 2] = 0.0
-    if degree >= 1:
-        out[1], out[2], out[3] = -c[1] * y, c[1] * z, -c[1] * x
-        if grads:
-            d[1, 1], d[2, 2], d[3, 0] = -c[1], c[1], -c[1]
-    if degree >= 2:
-        xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-        out[4], out[5], out[6] = c[2] * xy, c[3] * yz, c[4] * (2 * zz - xx - yy)
-        out[7], out[8] = c[5] * xz, c[6] * (xx - yy)
-        if grads:
-            d[4, 0], d[4, 1] = c[2] * y, c[2] * x
-            d[5, 1], d[5, 2] = c[3] * z, c[3] * y
-            d[6, 0], d[6, 1], d[6, 2] = -2 * c[4] * x, -2 * c[4] * y, 4 * c[4] * z
-            d[7, 0], d[7, 2] = c[5] * z, c[5] * x
-            d[8, 0], d[8, 1] = 2 * c[6] * x, -2 * c[6] * y
-    if degree >= 3:
-        xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-        out[9] = c[7] * y * (3 * xx - yy)
-        out[10] = c[8] * xy * z
-        out[11] = c[9] * y * (4 * zz - xx - yy)
-        out[12] = c[10] * z * (2 * zz - 3 * xx - 3 * yy)
-        out[13] = c[11] * x * (4 * zz - xx - yy)
-        out[14] = c[12] * z * (xx - yy)
-        out[15] = c[13] * x * (xx - 3 * yy)
-        if grads:
-            d[9, 0], d[9, 1] = c[7] * 6 * xy, c[7] * (3 * xx - 3 * yy)
-            d[10, 0], d[10, 1], d[10, 2] = c[8] * yz, c[8] * xz, c[8] * xy
-            d[11, 0], d[11, 1], d[11, 2] = -2 * c[9] * xy, c[9] * (4 * zz - xx - 3 * yy), 8 * c[9] * yz
-            d[12, 0], d[12, 1], d[12, 2] = -6 * c[10] * xz, -6 * c[10] * yz, c[10] * (6 * zz - 3 * xx - 3 * yy)
-            d[13, 0], d[13, 1], d[13, 2] = c[11] * (4 * zz - 3 * xx - yy), -2 * c[11] * xy, 8 * c[11] * xz
-            d[14, 0], d[14, 1], d[14, 2] = 2 * c[12] * xz, -2 * c[12] * yz, c[12] * (xx - yy)
-            d[15, 0], d[15, 1] = c[13] * (3 * xx - 3 * yy), -6 * c[13] * xy
+@njit(**_LANES_JIT)
+def _direction_lanes(means, center, lo, m, dirs):
+    """``normalize(means - center)`` of the block's Gaussians into the rows of ``dirs``, and the clamped length."""
+    cx, cy, cz = center[0], center[1], center[2]
+    for jj in range(m):
+        i, j = np.uint64(lo + jj), np.uint64(jj)
+        vx, vy, vz = means[i, 0] - cx, means[i, 1] - cy, means[i, 2] - cz
+        n = max(math.sqrt(vx * vx + vy * vy + vz * vz), _NORM_EPS)
+        dirs[_cell(_DIR_X, j)], dirs[_cell(_DIR_Y, j)], dirs[_cell(_DIR_Z, j)] = vx / n, vy / n, vz / n
+        dirs[_cell(_DIR_N, j)] = n
 
 
-@njit(**_JIT)
-def _direction(means, center, i):
-    vx, vy, vz = means[i, 0] - center[0], means[i, 1] - center[1], means[i, 2] - center[2]
-    n = max(math.sqrt(vx * vx + vy * vy + vz * vz), _NORM_EPS)
-    return vx / n, vy / n, vz / n, n
+@njit(inline="always", **_JIT)
+def _unit_direction(dirs, j):
+    return dirs[_cell(_DIR_X, j)], dirs[_cell(_DIR_Y, j)], dirs[_cell(_DIR_Z, j)]
 
 
-@njit(**_JIT)
-def _sh_rgb(basis, k, dc, rest, i):
-    """The three channels' ``sum_j basis[j] · coefficient[j]`` of Gaussian ``i`` before the offset.
+@njit(**_LANES_JIT)
+def _basis_lanes(dirs, m, basis):
+    """The 16 basis values of each lane's direction into rows 0..15 of ``basis``.
 
-    Three scalar sums side by side: their additions overlap in the pipeline, where a loop over the
-    channels would wait for each sum in turn. Each sum adds its terms in increasing ``j``.
+    :func:`splatkit.raster.sh.sh_basis`'s formulas. All 16 whatever the degree (the callers read the first
+    ``(degree + 1)²``): a test per degree inside the loop would keep it from vectorising.
     """
-    s0, s1, s2 = basis[0] * dc[i, 0], basis[0] * dc[i, 1], basis[0] * dc[i, 2]
-    for j in range(1, k):
-        b = basis[j]
-        s0 += b * rest[i, j - 1, 0]
-        s1 += b * rest[i, j - 1, 1]
-        s2 += b * rest[i, j - 1, 2]
-    return s0, s1, s2
+    for jj in range(m):
+        j = np.uint64(jj)
+        x, y, z = _unit_direction(dirs, j)
+        xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+        basis[_cell(0, j)] = C0
+        basis[_cell(1, j)], basis[_cell(2, j)], basis[_cell(3, j)] = -C1 * y, C1 * z, -C1 * x
+        basis[_cell(4, j)], basis[_cell(5, j)] = C2[0] * xy, C2[1] * yz
+        basis[_cell(6, j)] = C2[2] * (2 * zz - xx - yy)
+        basis[_cell(7, j)], basis[_cell(8, j)] = C2[3] * xz, C2[4] * (xx - yy)
+        basis[_cell(9, j)] = C3[0] * y * (3 * xx - yy)
+        basis[_cell(10, j)] = C3[1] * xy * z
+        basis[_cell(11, j)] = C3[2] * y * (4 * zz - xx - yy)
+        basis[_cell(12, j)] = C3[3] * z * (2 * zz - 3 * xx - 3 * yy)
+        basis[_cell(13, j)] = C3[4] * x * (4 * zz - xx - yy)
+        basis[_cell(14, j)] = C3[5] * z * (xx - yy)
+        basis[_cell(15, j)] = C3[6] * x * (xx - 3 * yy)
+
+
+@njit(**_LANES_JIT)
+def _basis_grad_lanes(dirs, m, grads):
+    """The derivatives of :func:`_basis_lanes`' values along x, y, z into rows ``3 k + axis`` of ``grads``."""
+    for jj in range(m):
+        j = np.uint64(jj)
+        x, y, z = _unit_direction(dirs, j)
+        xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+        grads[_cell(0, j)], grads[_cell(1, j)], grads[_cell(2, j)] = 0.0, 0.0, 0.0
+        grads[_cell(3, j)], grads[_cell(4, j)], grads[_cell(5, j)] = 0.0, -C1, 0.0
+        grads[_cell(6, j)], grads[_cell(7, j)], grads[_cell(8, j)] = 0.0, 0.0, C1
+        grads[_cell(9, j)], grads[_cell(10, j)], grads[_cell(11, j)] = -C1, 0.0, 0.0
+        grads[_cell(12, j)], grads[_cell(13, j)], grads[_cell(14, j)] = C2[0] * y, C2[0] * x, 0.0
+        grads[_cell(15, j)], grads[_cell(16, j)], grads[_cell(17, j)] = 0.0, C2[1] * z, C2[1] * y
+        grads[_cell(18, j)], grads[_cell(19, j)] = -2 * C2[2] * x, -2 * C2[2] * y
+        grads[_cell(20, j)] = 4 * C2[2] * z
+        grads[_cell(21, j)], grads[_cell(22, j)], grads[_cell(23, j)] = C2[3] * z, 0.0, C2[3] * x
+        grads[_cell(24, j)], grads[_cell(25, j)], grads[_cell(26, j)] = 2 * C2[4] * x, -2 * C2[4] * y, 0.0
+        grads[_cell(27, j)], grads[_cell(28, j)] = C3[0] * 6 * xy, C3[0] * (3 * xx - 3 * yy)
+        grads[_cell(29, j)] = 0.0
+        grads[_cell(30, j)], grads[_cell(31, j)], grads[_cell(32, j)] = C3[1] * yz, C3[1] * xz, C3[1] * xy
+        grads[_cell(33, j)], grads[_cell(34, j)] = -2 * C3[2] * xy, C3[2] * (4 * zz - xx - 3 * yy)
+        grads[_cell(35, j)] = 8 * C3[2] * yz
+        grads[_cell(36, j)], grads[_cell(37, j)] = -6 * C3[3] * xz, -6 * C3[3] * yz
+        grads[_cell(38, j)] = C3[3] * (6 * zz - 3 * xx - 3 * yy)
+        grads[_cell(39, j)], grads[_cell(40, j)] = C3[4] * (4 * zz - 3 * xx - yy), -2 * C3[4] * xy
+        grads[_cell(41, j)] = 8 * C3[4] * xz
+        grads[_cell(42, j)], grads[_cell(43, j)], grads[_cell(44, j)] = 2 * C3[5] * xz, -2 * C3[5] * yz, C3[5] * (xx - yy)
+        grads[_cell(45, j)], grads[_cell(46, j)] = C3[6] * (3 * xx - 3 * yy), -6 * C3[6] * xy
+        grads[_cell(47, j)] = 0.0
+
+
+@njit(**_JIT)
+def _gather_coefficients(dc, rest, lo, m, k, coef):
+    """The block's first ``k`` SH coefficients into rows ``3 r + channel`` of ``coef`` (``r = 0``: ``dc``).
+
+    ``rest`` is ``(N, 3 (K - 1))``: the ``(N, K - 1, 3)`` coefficients above the constant one, flattened per Gaussian.
+    """
+    for jj in range(m):
+        i, j = np.uint64(lo + jj), np.uint64(jj)
+        for ch in range(3):
+            coef[_cell(ch, j)] = dc[i, ch]
+        for q in range(3 * (k - 1)):
+            coef[_cell(3 + q, j)] = rest[i, q]
+
+
+@njit(**_LANES_JIT)
+def _sum_lanes(basis, coef, k, m, sums):
+    """Row ``ch`` of ``sums``: ``Σ_{r<k} basis[r] · coef[3 r + ch]`` per lane, added in increasing ``r``."""
+    for jj in range(m):
+        j = np.uint64(jj)
+        b = basis[_cell(0, j)]
+        sums[_cell(0, j)], sums[_cell(1, j)], sums[_cell(2, j)] = \
+            b * coef[_cell(0, j)], b * coef[_cell(1, j)], b * coef[_cell(2, j)]
+    for r in range(1, k):
+        for jj in range(m):
+            j = np.uint64(jj)
+            b = basis[_cell(r, j)]
+            sums[_cell(0, j)] += b * coef[_cell(3 * r, j)]
+            sums[_cell(1, j)] += b * coef[_cell(3 * r + 1, j)]
+            sums[_cell(2, j)] += b * coef[_cell(3 * r + 2, j)]
+
+
+@njit(**_LANES_JIT)
+def _gate_lanes(g_out, sums, lo, m, gate):
+    """Row ``ch`` of ``gate``: the upstream gradient of channel ``ch``, 0 where ``max(·, 0)`` clamped it."""
+    for jj in range(m):
+        i, j = np.uint64(lo + jj), np.uint64(jj)
+        for ch in range(3):
+            gate[_cell(ch, j)] = g_out[i, ch] if sums[_cell(ch, j)] + 0.5 >= 0.0 else 0.0
+
+
+@njit(**_LANES_JIT)
+def _mean_grad_lanes(dirs, grads, coef, gate, k, m, out):
+    """Rows 0..2 of ``out``: the gradient w.r.t. the means through the view direction.
+
+    ``Σ_ch Σ_r ∂basis_r/∂dir · coef[3 r + ch] · gate[ch]`` (channel by channel, ``r`` increasing) through
+    ``dir = v / max(|v|, eps)``: ``(g - dir (dir·g)) / |v|``, or ``g / eps`` where the length is clamped.
+    """
+    for jj in range(m):
+        j = np.uint64(jj)
+        out[_cell(0, j)], out[_cell(1, j)], out[_cell(2, j)] = 0.0, 0.0, 0.0
+    for ch in range(3):
+        for r in range(1, k):
+            for jj in range(m):
+                j = np.uint64(jj)
+                c, g = coef[_cell(3 * r + ch, j)], gate[_cell(ch, j)]
+                out[_cell(0, j)] += grads[_cell(3 * r, j)] * c * g
+                out[_cell(1, j)] += grads[_cell(3 * r + 1, j)] * c * g
+                out[_cell(2, j)] += grads[_cell(3 * r + 2, j)] * c * g
+    for jj in range(m):
+        j = np.uint64(jj)
+        x, y, z = _unit_direction(dirs, j)
+        n = dirs[_cell(_DIR_N, j)]
+        gx, gy, gz = out[_cell(0, j)], out[_cell(1, j)], out[_cell(2, j)]
+        clamped = n <= _NORM_EPS
+        dot = x * gx + y * gy + z * gz
+        out[_cell(0, j)] = gx / n if clamped else (gx - x * dot) / n
+        out[_cell(1, j)] = gy / n if clamped else (gy - y * dot) / n
+        out[_cell(2, j)] = gz / n if clamped else (gz - z * dot) / n
 
 
 @njit(parallel=True, **_JIT)
 def _sh_fwd(degree, means, center, dc, rest, out):
-    k = (degree + 1) ** 2
-    n = means.shape[0]
-    for task in prange((n + _CHUNK - 1) // _CHUNK):
-      basis = np.empty(16)
-      none = np.empty((0, 3))
-      for i in range(task * _CHUNK, min(n, (task + 1) * _CHUNK)):
-        x, y, z, _ = _direction(means, center, i)
-        _basis(degree, x, y, z, basis, none)
-        s0, s1, s2 = _sh_rgb(basis, k, dc, rest, i)
-        out[i, 0] = max(s0 + 0.5, 0.0)
-        out[i, 1] = max(s1 + 0.5, 0.0)
-        out[i, 2] = max(s2 + 0.5, 0.0)
+    k, n = (degree + 1) ** 2, means.shape[0]
+    for block in prange((n + _BLOCK - 1) // _BLOCK):
+        lo, m = _block_span(block, n)
+        dirs, basis, sums = np.empty(4 * _BLOCK), np.empty(_N_BASIS * _BLOCK), np.empty(3 * _BLOCK)
+        coef = np.empty(3 * _N_BASIS * _BLOCK, dc.dtype)
+        _direction_lanes(means, center, lo, m, dirs)
+        _basis_lanes(dirs, m, basis)
+        _gather_coefficients(dc, rest, lo, m, k, coef)
+        _sum_lanes(basis, coef, k, m, sums)
+        for jj in range(m):
+            i, j = np.uint64(lo + jj), np.uint64(jj)
+            for ch in range(3):
+                out[i, ch] = max(sums[_cell(ch, j)] + 0.5, 0.0)
 
 
 @njit(parallel=True, **_JIT)
 def _sh_bwd(degree, means, center, dc, rest, g_out, g_means, g_dc, g_rest):
-    k = (degree + 1) ** 2
-    count = means.shape[0]
-    for task in prange((count + _CHUNK - 1) // _CHUNK):
-      basis = np.empty(16)
-      d = np.empty((16, 3))
-      for i in range(task * _CHUNK, min(count, (task + 1) * _CHUNK)):
-        if _all_zero(g_out[i]):  # not rendered: skip (module docstring)
-            _zero_row(g_means, i)
-            _zero_row(g_dc, i)
-            _zero_row(g_rest, i)
-            continue
-        x, y, z, n = _direction(means, center, i)
-        _basis(degree, x, y, z, basis, d)
-        gdx = gdy = gdz = 0.0
-        sums = _sh_rgb(basis, k, dc, rest, i)
-        for ch in range(3):
-            g = g_out[i, ch] if sums[ch] + 0.5 >= 0.0 else 0.0  # clamp_min passes at the bound
-            g_dc[i, ch] = basis[0] * g
-            for j in range(1, k):
-                g_rest[i, j - 1, ch] = basis[j] * g
-                gdx += d[j, 0] * rest[i, j - 1, ch] * g
-                gdy += d[j, 1] * rest[i, j - 1, ch] * g
-                gdz += d[j, 2] * rest[i, j - 1, ch] * g
-        if n <= _NORM_EPS:
-            g_means[i, 0], g_means[i, 1], g_means[i, 2] = gdx / n, gdy / n, gdz / n
-        else:
-            dot = x * gdx + y * gdy + z * gdz
-            g_means[i, 0] = (gdx - x * dot) / n
-            g_means[i, 1] = (gdy - y * dot) / n
-            g_means[i, 2] = (gdz - z * dot) / n
+    k, n = (degree + 1) ** 2, means.shape[0]
+    for block in prange((n + _BLOCK - 1) // _BLOCK):
+        lo, m = _block_span(block, n)
+        rendered = np.empty(_BLOCK, np.bool_)
+        any_rendered = False
+        for jj in range(m):
+            rendered[jj] = not _all_zero(g_out[lo + jj])
+            any_rendered |= rendered[jj]
+        dirs, basis, sums = np.empty(4 * _BLOCK), np.empty(_N_BASIS * _BLOCK), np.empty(3 * _BLOCK)
+        grads, coef = np.empty(3 * _N_BASIS * _BLOCK), np.empty(3 * _N_BASIS * _BLOCK, dc.dtype)
+        gate, g_dir = np.empty(3 * _BLOCK), np.empty(3 * _BLOCK)
+        if any_rendered:
+            _direction_lanes(means, center, lo, m, dirs)
+            _basis_lanes(dirs, m, basis)
+            _basis_grad_lanes(dirs, m, grads)
+            _gather_coefficients(dc, rest, lo, m, k, coef)
+            _sum_lanes(basis, coef, k, m, sums)
+            _gate_lanes(g_out, sums, lo, m, gate)
+            _mean_grad_lanes(dirs, grads, coef, gate, k, m, g_dir)
+        for jj in range(m):
+            i, j = np.uint64(lo + jj), np.uint64(jj)
+            if not rendered[j]:  # not rendered: zero rows (module docstring)
+                _zero_row(g_means, i)
+                _zero_row(g_dc, i)
+                _zero_row(g_rest, i)
+                continue
+            g0, g1, g2 = gate[_cell(0, j)], gate[_cell(1, j)], gate[_cell(2, j)]
+            b = basis[_cell(0, j)]
+            g_dc[i, 0], g_dc[i, 1], g_dc[i, 2] = b * g0, b * g1, b * g2
+            for r in range(1, k):
+                b, q = basis[_cell(r, j)], np.uint64(3 * r - 3)
+                g_rest[i, q], g_rest[i, q + 1], g_rest[i, q + 2] = b * g0, b * g1, b * g2
+            for ch in range(3):
+                g_means[i, ch] = g_dir[_cell(ch, j)]
 
 
 class _SH(torch.autograd.Function):
     @staticmethod
     def forward(ctx, degree, means, center, dc, rest):
         m, c, d, r = _np(means), _np(center.to(torch.float64)), _np(dc), _np(rest)
+        r = r.reshape(r.shape[0], 3 * r.shape[1])  # per Gaussian, the coefficients in one row
         out = np.empty(d.shape, d.dtype)
         _sh_fwd(degree, m, c, d, r, out)
         ctx.saved = (degree, m, c, d, r)
@@ -526,11 +620,12 @@ class _SH(torch.autograd.Function):
     def backward(ctx, g_out):
         degree, m, c, d, r = ctx.saved
         # The kernel writes the coefficients up to the degree; only those above it need zeros.
-        full = (degree + 1) ** 2 - 1 == r.shape[1]
+        full = 3 * ((degree + 1) ** 2 - 1) == r.shape[1]
         g_rest = np.empty(r.shape, r.dtype) if full else np.zeros(r.shape, r.dtype)
         g_means, g_dc = np.empty(m.shape, m.dtype), np.empty(d.shape, d.dtype)
         _sh_bwd(degree, m, c, d, r, _np(g_out), g_means, g_dc, g_rest)
-        return None, torch.from_numpy(g_means), None, torch.from_numpy(g_dc), torch.from_numpy(g_rest)
+        g_rest = torch.from_numpy(g_rest.reshape(r.shape[0], r.shape[1] // 3, 3))
+        return None, torch.from_numpy(g_means), None, torch.from_numpy(g_dc), g_rest
 
 
 def sh_colors(degree: int, sh_dc: torch.Tensor, sh_rest: torch.Tensor, means: torch.Tensor,

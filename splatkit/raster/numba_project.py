@@ -28,6 +28,17 @@ model at 240x135 the projection forward takes about 1 ms against 2.3-3.0 ms one 
 same order (no fast-math), so they give the same bits; a test checks that the block a Gaussian falls
 in changes none of its outputs or gradients.
 
+**The SH colours run in blocks too**, with the loops turned around: a block's directions, basis values
+(:func:`_basis_lanes`, all 16 whatever the degree) and coefficients (:func:`_gather_coefficients`) go
+into rows, and each sum is one vectorised loop over the lanes per coefficient (:func:`_sum_lanes`,
+:func:`_mean_grad_lanes`), where a loop over one Gaussian's coefficients waits on every addition in
+turn. The backward packs a block's rendered Gaussians into its lanes, so the ones it skips cost no
+lane. Each lane adds its terms in the same order as that loop, so again the same bits (tested). On
+Pots' trained 32k-Gaussian model (degree 3, two threads, 30% of the Gaussians without an upstream
+gradient) the forward takes about 1.2 ms against 1.8 ms and the backward 2.5 ms against 4.0 ms one
+Gaussian at a time; gathering the coefficients (45 floats per Gaussian, read from beyond the caches)
+is about half of the forward.
+
 Precision: the parameters' products among themselves (the rotation, ``M`` and ``Σ``) are in the
 inputs' dtype, as in the torch reference; everything that meets the float64 camera is float64, cast
 to the inputs' dtype at the end. Differences from the torch reference are rounding only;
@@ -408,11 +419,11 @@ _DIR_X, _DIR_Y, _DIR_Z, _DIR_N = range(4)
 
 
 @njit(**_LANES_JIT)
-def _direction_lanes(means, center, lo, m, dirs):
-    """``normalize(means - center)`` of the block's Gaussians into the rows of ``dirs``, and the clamped length."""
+def _direction_lanes(means, center, lanes, m, dirs):
+    """``normalize(means - center)`` of Gaussians ``lanes[:m]`` into the rows of ``dirs``, and the clamped length."""
     cx, cy, cz = center[0], center[1], center[2]
     for jj in range(m):
-        i, j = np.uint64(lo + jj), np.uint64(jj)
+        i, j = np.uint64(lanes[jj]), np.uint64(jj)
         vx, vy, vz = means[i, 0] - cx, means[i, 1] - cy, means[i, 2] - cz
         n = max(math.sqrt(vx * vx + vy * vy + vz * vz), _NORM_EPS)
         dirs[_cell(_DIR_X, j)], dirs[_cell(_DIR_Y, j)], dirs[_cell(_DIR_Z, j)] = vx / n, vy / n, vz / n
@@ -481,13 +492,14 @@ def _basis_grad_lanes(dirs, m, grads):
 
 
 @njit(**_JIT)
-def _gather_coefficients(dc, rest, lo, m, k, coef):
-    """The block's first ``k`` SH coefficients into rows ``3 r + channel`` of ``coef`` (``r = 0``: ``dc``).
+def _gather_coefficients(dc, rest, lanes, m, k, coef):
+    """The first ``k`` SH coefficients of Gaussians ``lanes[:m]`` into rows ``3 r + channel`` of ``coef`` (``r = 0``:
+    ``dc``).
 
     ``rest`` is ``(N, 3 (K - 1))``: the ``(N, K - 1, 3)`` coefficients above the constant one, flattened per Gaussian.
     """
     for jj in range(m):
-        i, j = np.uint64(lo + jj), np.uint64(jj)
+        i, j = np.uint64(lanes[jj]), np.uint64(jj)
         for ch in range(3):
             coef[_cell(ch, j)] = dc[i, ch]
         for q in range(3 * (k - 1)):
@@ -512,10 +524,10 @@ def _sum_lanes(basis, coef, k, m, sums):
 
 
 @njit(**_LANES_JIT)
-def _gate_lanes(g_out, sums, lo, m, gate):
+def _gate_lanes(g_out, sums, lanes, m, gate):
     """Row ``ch`` of ``gate``: the upstream gradient of channel ``ch``, 0 where ``max(·, 0)`` clamped it."""
     for jj in range(m):
-        i, j = np.uint64(lo + jj), np.uint64(jj)
+        i, j = np.uint64(lanes[jj]), np.uint64(jj)
         for ch in range(3):
             gate[_cell(ch, j)] = g_out[i, ch] if sums[_cell(ch, j)] + 0.5 >= 0.0 else 0.0
 
@@ -555,11 +567,12 @@ def _sh_fwd(degree, means, center, dc, rest, out):
     k, n = (degree + 1) ** 2, means.shape[0]
     for block in prange((n + _BLOCK - 1) // _BLOCK):
         lo, m = _block_span(block, n)
+        lanes = np.arange(lo, lo + m)
         dirs, basis, sums = np.empty(4 * _BLOCK), np.empty(_N_BASIS * _BLOCK), np.empty(3 * _BLOCK)
         coef = np.empty(3 * _N_BASIS * _BLOCK, dc.dtype)
-        _direction_lanes(means, center, lo, m, dirs)
+        _direction_lanes(means, center, lanes, m, dirs)
         _basis_lanes(dirs, m, basis)
-        _gather_coefficients(dc, rest, lo, m, k, coef)
+        _gather_coefficients(dc, rest, lanes, m, k, coef)
         _sum_lanes(basis, coef, k, m, sums)
         for jj in range(m):
             i, j = np.uint64(lo + jj), np.uint64(jj)
@@ -572,29 +585,31 @@ def _sh_bwd(degree, means, center, dc, rest, g_out, g_means, g_dc, g_rest):
     k, n = (degree + 1) ** 2, means.shape[0]
     for block in prange((n + _BLOCK - 1) // _BLOCK):
         lo, m = _block_span(block, n)
-        rendered = np.empty(_BLOCK, np.bool_)
-        any_rendered = False
-        for jj in range(m):
-            rendered[jj] = not _all_zero(g_out[lo + jj])
-            any_rendered |= rendered[jj]
+        lanes = np.empty(_BLOCK, np.int64)  # the block's rendered Gaussians, side by side
+        used = 0
+        for i in range(lo, lo + m):
+            if g_out[i, 0] == 0.0 and g_out[i, 1] == 0.0 and g_out[i, 2] == 0.0:  # not rendered (module docstring)
+                for ch in range(3):
+                    g_means[i, ch] = g_dc[i, ch] = 0.0
+                for q in range(rest.shape[1]):
+                    g_rest[i, q] = 0.0
+            else:
+                lanes[used] = i
+                used += 1
+        if used == 0:
+            continue
         dirs, basis, sums = np.empty(4 * _BLOCK), np.empty(_N_BASIS * _BLOCK), np.empty(3 * _BLOCK)
         grads, coef = np.empty(3 * _N_BASIS * _BLOCK), np.empty(3 * _N_BASIS * _BLOCK, dc.dtype)
         gate, g_dir = np.empty(3 * _BLOCK), np.empty(3 * _BLOCK)
-        if any_rendered:
-            _direction_lanes(means, center, lo, m, dirs)
-            _basis_lanes(dirs, m, basis)
-            _basis_grad_lanes(dirs, m, grads)
-            _gather_coefficients(dc, rest, lo, m, k, coef)
-            _sum_lanes(basis, coef, k, m, sums)
-            _gate_lanes(g_out, sums, lo, m, gate)
-            _mean_grad_lanes(dirs, grads, coef, gate, k, m, g_dir)
-        for jj in range(m):
-            i, j = np.uint64(lo + jj), np.uint64(jj)
-            if not rendered[j]:  # not rendered: zero rows (module docstring)
-                _zero_row(g_means, i)
-                _zero_row(g_dc, i)
-                _zero_row(g_rest, i)
-                continue
+        _direction_lanes(means, center, lanes, used, dirs)
+        _basis_lanes(dirs, used, basis)
+        _basis_grad_lanes(dirs, used, grads)
+        _gather_coefficients(dc, rest, lanes, used, k, coef)
+        _sum_lanes(basis, coef, k, used, sums)
+        _gate_lanes(g_out, sums, lanes, used, gate)
+        _mean_grad_lanes(dirs, grads, coef, gate, k, used, g_dir)
+        for jj in range(used):
+            i, j = np.uint64(lanes[jj]), np.uint64(jj)
             g0, g1, g2 = gate[_cell(0, j)], gate[_cell(1, j)], gate[_cell(2, j)]
             b = basis[_cell(0, j)]
             g_dc[i, 0], g_dc[i, 1], g_dc[i, 2] = b * g0, b * g1, b * g2

@@ -33,11 +33,10 @@ in changes none of its outputs or gradients.
 into rows, and each sum is one vectorised loop over the lanes per coefficient (:func:`_sum_lanes`,
 :func:`_mean_grad_lanes`), where a loop over one Gaussian's coefficients waits on every addition in
 turn. The backward packs a block's rendered Gaussians into its lanes, so the ones it skips cost no
-lane. Each lane adds its terms in the same order as that loop, so again the same bits (tested). On
-Pots' trained 32k-Gaussian model (degree 3, two threads, 30% of the Gaussians without an upstream
-gradient) the forward takes about 1.2 ms against 1.8 ms and the backward 2.5 ms against 4.0 ms one
-Gaussian at a time; gathering the coefficients (45 floats per Gaussian, read from beyond the caches)
-is about half of the forward.
+lane. Each lane adds its terms in the same order as that loop, so again the same bits (tested). In a
+training step on Pots' trained 32k-Gaussian model the SH forward and the projection + SH backward take
+0.1-0.5 ms less than one Gaussian at a time (``benchmarks/results/train_step_sh_baseline.md``): reading
+the coefficients (45 floats per Gaussian, from beyond the caches) bounds the forward.
 
 Precision: the parameters' products among themselves (the rotation, ``M`` and ``Σ``) are in the
 inputs' dtype, as in the torch reference; everything that meets the float64 camera is float64, cast

@@ -8,7 +8,10 @@ changes *how* they are evaluated:
   depth-sorted Gaussians front to back and, for each, touches only the pixels of the tile inside
   its footprint -- the ellipse where ``o·exp(power) >= 1/255`` and ``power >= -4.5``, solved
   row by row (:func:`_footprint`, once per Gaussian and call; :func:`_row_span`) and padded by the rounding error of
-  ``power``, so the exact per-pixel tests still decide. Where gradients will be needed it stores
+  ``power``, so the exact per-pixel tests still decide. Each row's falloffs come first, in one loop that LLVM
+  vectorises (:func:`_row_falloffs`: the power and an inlined ``exp`` with the C library's bits,
+  :mod:`splatkit.raster.numba_expf`), and the compositing loop over the row's pixels reads them: its chain of
+  dependent operations per pixel no longer waits on a call to ``expf``. Where gradients will be needed it stores
   every ``exp(power)`` it evaluates (-1 where ``power`` is out of range), in one block per
   intersection (the cells of the Gaussian's pixel box in the tile), for the backward. Per-pixel
   state (transmittance, accumulated colour, "done" flags) of both streams lives in small per-tile
@@ -73,6 +76,7 @@ from numba import njit, prange
 from numba.extending import overload
 from numba.np import numpy_support
 
+from splatkit.raster.numba_expf import exp_like
 from splatkit.raster.numba_project import project_gaussians, sh_colors
 from splatkit.raster.numba_threads import configure_numba
 from splatkit.raster.projection import TILE, Projected, TileBins
@@ -288,6 +292,24 @@ def _like_overload(value, like):
     return impl
 
 
+@njit(inline="always", error_model="numpy", **_JIT)
+def _row_falloffs(pix_x, tx0, x0, x1, mx, dy, a, b, c, half, power_min, one, row):
+    """``row[lx]``: the falloff ``exp(power)`` of the pixels ``x0 <= lx < x1`` of one tile row, -1 where ``power``
+    is out of ``[power_min, 0]``.
+
+    The reference's expression for ``power``, operation for operation, in the inputs' dtype, and its ``exp``
+    (of a float32: :func:`~splatkit.raster.numba_expf.expf`, the C library's bits) evaluated on every pixel of
+    the span and selected: no branch and no call, so LLVM vectorises the loop. In the compositing loop that
+    follows, each pixel's long chain of dependent operations no longer starts with an ``exp``.
+    """
+    for lx in range(x0, x1):
+        dx = pix_x[np.uint64(tx0 + lx)] - mx
+        power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
+        inside = (power <= 0) & (power >= power_min)
+        falloff = exp_like(power)
+        row[np.uint64(lx)] = falloff if inside else -one
+
+
 # Per-pixel stream state bits: a pixel is skipped once both of its streams have stopped.
 _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 
@@ -355,6 +377,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         running = n_pix * (int(has_main) + int(has_extra))  # (pixel, stream) pairs still compositing
         col = np.empty(n_ch)  # the current Gaussian's values in float64, out of the pixel loop
         x_col = np.empty(n_x)
+        row = np.empty(tw, image.dtype)  # the current row's falloffs (:func:`_row_falloffs`)
         for k in range(start, end):
             if running == 0:
                 break
@@ -373,21 +396,17 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
             for ly in range(y0, y1):
                 dy = pix_y[ty0 + ly] - my
                 x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1, span_min_width)
+                _row_falloffs(pix_x, tx0, x0, x1, mx, dy, a, b, c, half, power_min, one, row)
                 for lx in range(x0, x1):
                     p = np.uint64(ly * tw + lx)
                     cell = np.uint64(cell0 + ly * (bx1 - bx0) + lx)
                     if state[p] == _BOTH_DONE:
                         continue
-                    # The reference's expression, operation for operation, in the inputs' dtype.
-                    dx = pix_x[np.uint64(tx0 + lx)] - mx
-                    power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
-                    if power > 0 or power < power_min:
-                        if save_falloffs:
-                            falloffs[cell] = -one  # outside: no falloff
-                        continue
-                    falloff = math.exp(power)
+                    falloff = row[np.uint64(lx)]
                     if save_falloffs:
-                        falloffs[cell] = falloff
+                        falloffs[cell] = falloff  # -1 outside
+                    if falloff < 0:
+                        continue
                     if not state[p] & _MAIN_DONE:
                         al = min(alpha_max, o * falloff)
                         if al >= alpha_min:

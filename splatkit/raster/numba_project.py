@@ -485,7 +485,8 @@ def _basis_grad_lanes(dirs, m, grads):
         grads[_cell(38, j)] = C3[3] * (6 * zz - 3 * xx - 3 * yy)
         grads[_cell(39, j)], grads[_cell(40, j)] = C3[4] * (4 * zz - 3 * xx - yy), -2 * C3[4] * xy
         grads[_cell(41, j)] = 8 * C3[4] * xz
-        grads[_cell(42, j)], grads[_cell(43, j)], grads[_cell(44, j)] = 2 * C3[5] * xz, -2 * C3[5] * yz, C3[5] * (xx - yy)
+        grads[_cell(42, j)], grads[_cell(43, j)] = 2 * C3[5] * xz, -2 * C3[5] * yz
+        grads[_cell(44, j)] = C3[5] * (xx - yy)
         grads[_cell(45, j)], grads[_cell(46, j)] = C3[6] * (3 * xx - 3 * yy), -6 * C3[6] * xy
         grads[_cell(47, j)] = 0.0
 

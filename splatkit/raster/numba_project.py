@@ -408,10 +408,7 @@ def project_gaussians(means, quats, scales, viewmat, K, width, height) -> Projec
 
 
 # ---------------------------------------------------------------------------------------------- SH
-# The SH kernels run in blocks of ``_BLOCK`` Gaussians as the projection does, with the loops turned around:
-# per basis function (and channel), one branch-free loop over the block's lanes, which LLVM vectorises. Each
-# lane adds its terms in the order a loop over one Gaussian's coefficients does (increasing coefficient; the
-# backward's direction gradient channel by channel), so no output depends on the block a Gaussian falls in.
+# In blocks of ``_BLOCK`` Gaussians, the loops turned around (module docstring).
 _N_BASIS = 16  # basis functions up to degree 3
 # Rows of a block of view directions (float64): the unit direction and the length it was divided by.
 _DIR_X, _DIR_Y, _DIR_Z, _DIR_N = range(4)
@@ -562,18 +559,26 @@ def _mean_grad_lanes(dirs, grads, coef, gate, k, m, out):
         out[_cell(2, j)] = gz / n if clamped else (gz - z * dot) / n
 
 
+@njit(**_JIT)
+def _sh_block(means, center, dc, rest, lanes, m, k):
+    """The first ``k`` coefficients' sums of Gaussians ``lanes[:m]`` (before the offset) and what the backward
+    reuses: ``(dirs, basis, coef, sums)``, the rows of :func:`_direction_lanes`, :func:`_basis_lanes`,
+    :func:`_gather_coefficients` and :func:`_sum_lanes`."""
+    dirs, basis, sums = np.empty(4 * _BLOCK), np.empty(_N_BASIS * _BLOCK), np.empty(3 * _BLOCK)
+    coef = np.empty(3 * _N_BASIS * _BLOCK, dc.dtype)
+    _direction_lanes(means, center, lanes, m, dirs)
+    _basis_lanes(dirs, m, basis)
+    _gather_coefficients(dc, rest, lanes, m, k, coef)
+    _sum_lanes(basis, coef, k, m, sums)
+    return dirs, basis, coef, sums
+
+
 @njit(parallel=True, **_JIT)
 def _sh_fwd(degree, means, center, dc, rest, out):
     k, n = (degree + 1) ** 2, means.shape[0]
     for block in prange((n + _BLOCK - 1) // _BLOCK):
         lo, m = _block_span(block, n)
-        lanes = np.arange(lo, lo + m)
-        dirs, basis, sums = np.empty(4 * _BLOCK), np.empty(_N_BASIS * _BLOCK), np.empty(3 * _BLOCK)
-        coef = np.empty(3 * _N_BASIS * _BLOCK, dc.dtype)
-        _direction_lanes(means, center, lanes, m, dirs)
-        _basis_lanes(dirs, m, basis)
-        _gather_coefficients(dc, rest, lanes, m, k, coef)
-        _sum_lanes(basis, coef, k, m, sums)
+        _, _, _, sums = _sh_block(means, center, dc, rest, np.arange(lo, lo + m), m, k)
         for jj in range(m):
             i, j = np.uint64(lo + jj), np.uint64(jj)
             for ch in range(3):
@@ -588,7 +593,9 @@ def _sh_bwd(degree, means, center, dc, rest, g_out, g_means, g_dc, g_rest):
         lanes = np.empty(_BLOCK, np.int64)  # the block's rendered Gaussians, side by side
         used = 0
         for i in range(lo, lo + m):
-            if g_out[i, 0] == 0.0 and g_out[i, 1] == 0.0 and g_out[i, 2] == 0.0:  # not rendered (module docstring)
+            # Not rendered (module docstring). Written out: the array views of ``_all_zero`` / ``_zero_row``
+            # cost their reference counting once per Gaussian here.
+            if g_out[i, 0] == 0.0 and g_out[i, 1] == 0.0 and g_out[i, 2] == 0.0:
                 for ch in range(3):
                     g_means[i, ch] = g_dc[i, ch] = 0.0
                 for q in range(rest.shape[1]):
@@ -598,14 +605,9 @@ def _sh_bwd(degree, means, center, dc, rest, g_out, g_means, g_dc, g_rest):
                 used += 1
         if used == 0:
             continue
-        dirs, basis, sums = np.empty(4 * _BLOCK), np.empty(_N_BASIS * _BLOCK), np.empty(3 * _BLOCK)
-        grads, coef = np.empty(3 * _N_BASIS * _BLOCK), np.empty(3 * _N_BASIS * _BLOCK, dc.dtype)
-        gate, g_dir = np.empty(3 * _BLOCK), np.empty(3 * _BLOCK)
-        _direction_lanes(means, center, lanes, used, dirs)
-        _basis_lanes(dirs, used, basis)
+        dirs, basis, coef, sums = _sh_block(means, center, dc, rest, lanes, used, k)
+        grads, gate, g_dir = np.empty(3 * _N_BASIS * _BLOCK), np.empty(3 * _BLOCK), np.empty(3 * _BLOCK)
         _basis_grad_lanes(dirs, used, grads)
-        _gather_coefficients(dc, rest, lanes, used, k, coef)
-        _sum_lanes(basis, coef, k, used, sums)
         _gate_lanes(g_out, sums, lanes, used, gate)
         _mean_grad_lanes(dirs, grads, coef, gate, k, used, g_dir)
         for jj in range(used):

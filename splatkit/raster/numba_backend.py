@@ -53,8 +53,11 @@ changes *how* they are evaluated:
   bits, fewer instructions per cell (benchmarks/README.md, "Training step against a baseline
   revision"). They are cast where they index, never mixed into arithmetic with signed integers
   (numba would promote the sum to float64).
-* **Channel counts are compile-time constants** (:func:`_channel_token`): the per-pixel loops over
-  the colour and extra channels are unrolled in one specialisation per count.
+* **Channel counts and flags are compile-time constants** (:func:`_channel_token`, :func:`_flag`): the
+  per-pixel loops over the colour and extra channels are unrolled in one specialisation per count, and
+  each combination of streams and saved state compiles without the code it does not run (the one-stream
+  compositing of the reference stage gains most; benchmarks/README.md, "Training step against a
+  baseline revision").
 
 Precision follows the reference exactly where it decides something: ``power``, ``exp`` and ``α``
 are computed in the inputs' dtype (float32 on the production path, float64 in gradchecks; the
@@ -315,9 +318,9 @@ _MAIN_DONE, _EXTRA_DONE, _BOTH_DONE = 1, 2, 3
 
 
 @njit(parallel=True, **_JIT)
-def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids, tile_ranges,
+def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, main_flag, extra_flag, gids, tile_ranges,
                     tiles_x, pix_x, pix_y, background, consts, footprints, boxes, falloff_offsets, span_min_width,
-                    channels, x_channels, save_falloffs, falloffs, save_weights, weights, image, alpha, x_image,
+                    channels, x_channels, falloffs_flag, falloffs, weights_flag, weights, image, alpha, x_image,
                     x_alpha, t_end, x_t_end, n_stop, x_n_stop):
     """Front-to-back compositing of every tile; writes the outputs in place.
 
@@ -326,9 +329,9 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
     means2d (M, 2), conics (M, 3), opacities (M,), colors (M, C), x_opacities (M,), x_values (M, E)
         Screen-space Gaussians in one float dtype (``x_`` = extra stream; ``E = 0`` without it),
         packed: the M that ``gids`` names, in its first-seen order (:func:`_first_seen_order`).
-    has_main, has_extra : bool
-        Which streams to composite (``has_main=False``: the extra stream alone, for change-only
-        training; the main outputs are then the background and 0).
+    main_flag, extra_flag : tuple
+        :func:`_flag` of which streams to composite (``has_main``, ``has_extra``; no main stream: the
+        extra stream alone, for change-only training; the main outputs are then the background and 0).
     gids (I,) int64, tile_ranges (T + 1,) int64, tiles_x : int
         The tile bins' live intersections (:func:`_live_intersections`: each Gaussian's pixel box
         reaches into its tile), numbered as the packed arrays.
@@ -341,13 +344,13 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         Boxes at most this wide are walked whole (:data:`SPAN_MIN_WIDTH`, :func:`_row_span`).
     channels, x_channels : tuple
         Of ``C`` and ``E`` elements (:func:`_channel_token`): the channel counts as compile-time constants.
-    falloff_offsets (I + 1,) int64, save_falloffs : bool, falloffs (falloff_offsets[-1],) dtype
-        Where ``save_falloffs``, every ``exp(power)`` evaluated (-1 where ``power`` is out of range,
+    falloff_offsets (I + 1,) int64, falloffs_flag : tuple, falloffs (falloff_offsets[-1],) dtype
+        Where ``falloffs_flag`` is set, every ``exp(power)`` evaluated (-1 where ``power`` is out of range,
         the backward's test) is stored in the block of its intersection (cells of its tile box,
         :func:`_live_intersections`), so the backward reads the same values instead of evaluating
         ``exp`` again (a third of the backward's time).
-    save_weights : bool, weights (falloff_offsets[-1],) float64
-        Where ``save_weights``, the main stream's blending weight ``α T`` of every pixel a Gaussian
+    weights_flag : tuple, weights (falloff_offsets[-1],) float64
+        Where ``weights_flag`` is set, the main stream's blending weight ``α T`` of every pixel a Gaussian
         contributes to, in the cell layout of ``falloffs`` (the other cells are left as they are:
         :func:`blend_weights` hands in zeros).
     image (H, W, C), alpha (H, W), x_image (H, W, E), x_alpha (H, W)
@@ -356,6 +359,8 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
         Saved for the backward: final transmittance, and the index in the tile's live list of the
         Gaussian at which the pixel stopped (the list's length when it never did).
     """
+    has_main, has_extra = len(main_flag) > 0, len(extra_flag) > 0
+    save_falloffs, save_weights = len(falloffs_flag) > 0, len(weights_flag) > 0
     height, width = alpha.shape
     n_ch, n_x = len(channels), len(x_channels)
     half, power_min, alpha_max = consts[_HALF], consts[_POWER_MIN], consts[_ALPHA_MAX]
@@ -407,7 +412,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                         falloffs[cell] = falloff  # -1 outside
                     if falloff < 0:
                         continue
-                    if not state[p] & _MAIN_DONE:
+                    if has_main and not state[p] & _MAIN_DONE:
                         al = min(alpha_max, o * falloff)
                         if al >= alpha_min:
                             t_new = trans[p] * (one - al)
@@ -423,7 +428,7 @@ def _forward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, h
                                 trans[p] = t_new
                                 if save_weights:
                                     weights[cell] = w
-                    if not state[p] & _EXTRA_DONE:
+                    if has_extra and not state[p] & _EXTRA_DONE:
                         al = min(alpha_max, xo * falloff)
                         if al >= alpha_min:
                             t_new = x_trans[p] * (one - al)
@@ -460,18 +465,18 @@ _G_COLORS = 7
 
 
 @njit(parallel=True, **_JIT)
-def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, has_main, has_extra, gids,
+def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, main_flag, extra_flag, gids,
                      tile_ranges, tiles_x, pix_x, pix_y, background, consts, footprints, boxes,
                      falloff_offsets, span_min_width, channels, x_channels, falloffs, t_end, x_t_end, n_stop,
-                     x_n_stop, grad_image, grad_alpha, grad_x_image, grad_x_alpha, geometry, grad_isect):
+                     x_n_stop, grad_image, grad_alpha, grad_x_image, grad_x_alpha, geometry_flag, grad_isect):
     """Back-to-front gradients of every tile into ``grad_isect`` (I, 7 + C + E) float64.
 
     Each tile zeroes its own rows first, so the buffer may hold anything on entry (it is reused).
 
     Row ``k`` receives the gradient of live intersection ``k`` w.r.t. ``(mx, my, a, b, c, o, x_o,
     colors..., x_values...)`` of packed Gaussian ``gids[k]``. Inputs as :func:`_forward_kernel`, plus its
-    saved state and the float64 upstream gradients ``grad_*`` shaped like the outputs. ``geometry``
-    False skips the ``(mx, my, a, b, c)`` columns (left 0): the fine-tune that trains only the change
+    saved state and the float64 upstream gradients ``grad_*`` shaped like the outputs. ``geometry_flag``
+    unset skips the ``(mx, my, a, b, c)`` columns (left 0): the fine-tune that trains only the change
     channels needs no gradient through the geometry, about a fifth of the work per pixel.
 
     Per pixel, with ``T_i`` the transmittance in front of Gaussian ``i``, ``T_end`` the final one
@@ -481,6 +486,7 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
     is carried back to front: ``∂L/∂α_i = T_i (g·c_i) - B_i / (1 - α_i)``, ``B_{i-1} = B_i + α_i T_i
     (g·c_i)``. Then ``α = min(0.99, o·G)``, ``G = exp(power)``, ``power = -½(a dx² + c dy²) - b dx dy``.
     """
+    has_main, has_extra, geometry = len(main_flag) > 0, len(extra_flag) > 0, len(geometry_flag) > 0
     height, width = t_end.shape
     n_ch, n_x = len(channels), len(x_channels)
     alpha_max, alpha_min, one = consts[_ALPHA_MAX], consts[_ALPHA_MIN], consts[_ONE]
@@ -548,8 +554,8 @@ def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, 
                 x0, x1 = _row_span(footprints, g, mx, dy, tx0, bx0, bx1, span_min_width)
                 for lx in range(x0, x1):
                     p = np.uint64(ly * tw + lx)
-                    main = local < stop[p]
-                    extra = local < x_stop[p]
+                    main = has_main and local < stop[p]
+                    extra = has_extra and local < x_stop[p]
                     if not (main or extra):
                         continue
                     # The falloff the forward saved here (every pixel visited here was visited there),
@@ -665,6 +671,13 @@ def _channel_token(n: int) -> tuple[int, ...]:
     return (0,) * int(n)
 
 
+def _flag(value: bool) -> tuple[int, ...]:
+    """``(0,)`` for True, ``()`` for False: a flag the kernels read as ``len(flag) > 0``, a compile-time
+    constant as :func:`_channel_token`'s counts are, so each combination of streams and saved state is
+    its own specialisation, without the branches of the others in its per-pixel loops."""
+    return (0,) * int(bool(value))
+
+
 def _prepare(means2d, conics, opacities, colors, x_opacities, x_values, gids, tile_ranges, tiles_x, width, height,
              has_main, has_extra, background):
     """What both kernels read: the packed Gaussians of the live intersections and the shared arguments.
@@ -672,7 +685,7 @@ def _prepare(means2d, conics, opacities, colors, x_opacities, x_values, gids, ti
     Returns ``(npd, arrays, live_gids, falloff_offsets, common)``: the numpy dtype, the packed
     ``(means2d, conics, opacities, colors, x_opacities, x_values)``, the live intersections'
     Gaussians in the model's numbering, their blocks of saved cells, and the arguments from
-    ``has_main`` to ``x_channels`` of :func:`_forward_kernel` (``falloff_offsets`` among them;
+    ``main_flag`` to ``x_channels`` of :func:`_forward_kernel` (``falloff_offsets`` among them;
     ``background`` (C,) float64 is one of them).
     """
     npd = torch.empty(0, dtype=means2d.dtype).numpy().dtype
@@ -692,7 +705,7 @@ def _prepare(means2d, conics, opacities, colors, x_opacities, x_values, gids, ti
     order, local_gids = _first_seen_order(live_gids, means2d.shape[0])
     arrays = tuple(np.take(a, order, axis=0) for a in arrays)
     footprints, boxes = np.take(footprints, order, axis=0), np.take(boxes, order, axis=0)
-    common = (has_main, has_extra, local_gids, live_ranges, tiles_x, pix_x, pix_y, background,
+    common = (_flag(has_main), _flag(has_extra), local_gids, live_ranges, tiles_x, pix_x, pix_y, background,
               _constants(npd), footprints, boxes, falloff_offsets, int(SPAN_MIN_WIDTH),
               _channel_token(colors.shape[1]), _channel_token(x_values.shape[1]))
     return npd, arrays, live_gids, falloff_offsets, common
@@ -721,8 +734,8 @@ class _Composite(torch.autograd.Function):
         n_stop = np.empty((height, width), np.int32)
         x_n_stop = np.zeros((height, width), np.int32)
         with numba.parallel_chunksize(1):
-            _forward_kernel(*arrays, *common, save_falloffs, falloffs, False, _NO_WEIGHTS, image, alpha, x_image,
-                            x_alpha, t_end, x_t_end, n_stop, x_n_stop)
+            _forward_kernel(*arrays, *common, _flag(save_falloffs), falloffs, _flag(False), _NO_WEIGHTS, image, alpha,
+                            x_image, x_alpha, t_end, x_t_end, n_stop, x_n_stop)
         ctx.arrays, ctx.common, ctx.state = arrays, common, (falloffs, t_end, x_t_end, n_stop, x_n_stop)
         ctx.live_gids, ctx.n, ctx.dtype = live_gids, means2d.shape[0], means2d.dtype
         return tuple(torch.from_numpy(a) for a in (image, alpha, x_image, x_alpha))
@@ -741,7 +754,7 @@ class _Composite(torch.autograd.Function):
         grad_isect = _scratch("grad_isect", (common[2].shape[0], _G_COLORS + n_ch + n_x))
         geometry = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         with numba.parallel_chunksize(1):
-            _backward_kernel(*arrays, *common, *state, *upstream, geometry, grad_isect)
+            _backward_kernel(*arrays, *common, *state, *upstream, _flag(geometry), grad_isect)
         grad_gauss = np.zeros((ctx.n, grad_isect.shape[1]))
         _reduce_kernel(ctx.live_gids, grad_isect, grad_gauss)  # in the model's numbering
         grad = torch.from_numpy(grad_gauss).to(ctx.dtype)
@@ -867,7 +880,7 @@ def blend_weights(
                np.zeros((height, width), npd), np.empty((height, width)), np.ones((height, width)),
                np.empty((height, width), np.int32), np.zeros((height, width), np.int32))
     with numba.parallel_chunksize(1):
-        _forward_kernel(*arrays, *common, False, _falloff_buffer(0, npd), True, weights, *outputs)
+        _forward_kernel(*arrays, *common, _flag(False), _falloff_buffer(0, npd), _flag(True), weights, *outputs)
     local_gids, live_ranges, packed_boxes = common[2], common[3], common[10]
     pixels, gaussians, values = np.empty(cells, np.int64), np.empty(cells, np.int64), np.empty(cells)
     count = _weight_entries(local_gids, live_gids, live_ranges, bins.tiles_x, width, height, packed_boxes,

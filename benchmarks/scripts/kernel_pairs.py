@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from splatkit.api import resolve_downscale
@@ -114,7 +115,7 @@ def main() -> None:
         modules = {"current": current, f"baseline {opts.baseline}": load_revision(opts.baseline, Path(folder))}
         generator = torch.Generator().manual_seed(0)
         upstream = []
-        for args, kwargs in calls:  # fixed upstream gradients per view; also compiles both modules
+        for args, kwargs in calls:  # fixed upstream gradients per view (the bit-for-bit check below compiles both)
             outs = [o for o in current.composite(*args, **kwargs) if o is not None]
             upstream.append([torch.randn(o.shape, generator=generator, dtype=o.dtype) for o in outs])
         identical = True
@@ -153,8 +154,6 @@ def main() -> None:
     result = {"benchmark": "kernel_pairs", "settings": settings, "identical_outputs_and_gradients": bool(identical),
               "rows": rows, "provenance": provenance(settings)}
     write_json_atomic(opts.json, result)
-    import pandas as pd
-
     table = to_markdown(pd.DataFrame(rows))
     title = (f"# Numba compositing, current against `{opts.baseline}`, paired calls "
              f"({'two streams' if opts.change else 'one stream'})\n\n")

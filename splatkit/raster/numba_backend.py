@@ -91,6 +91,11 @@ configure_numba()
 __all__ = ["composite", "blend_weights", "bin_gaussians", "project_gaussians", "sh_colors"]
 
 _JIT = dict(cache=True, fastmath=False, nogil=True)
+# The backward takes its decisions from the forward's saved state (stop indices, falloffs) and
+# repeats only single-operation tests (``o·G >= 1/255``) that fast-math cannot change, so LLVM may
+# contract and reorder its float64 sums: 1.12x, gradients within ~1e-15 relative of the exact order.
+# The forward stays exact: reordering its arithmetic moves its inclusion tests off the reference's.
+_JIT_BACKWARD = dict(_JIT, fastmath=True)
 
 _NO_LIMIT = 1 << 40  # pixel coordinates are clamped far inside int64 before rounding
 
@@ -464,7 +469,7 @@ _G_MX, _G_MY, _G_A, _G_B, _G_C, _G_O, _G_XO = range(7)
 _G_COLORS = 7
 
 
-@njit(parallel=True, **_JIT)
+@njit(parallel=True, **_JIT_BACKWARD)
 def _backward_kernel(means2d, conics, opacities, colors, x_opacities, x_values, main_flag, extra_flag, gids,
                      tile_ranges, tiles_x, pix_x, pix_y, background, consts, footprints, boxes,
                      falloff_offsets, span_min_width, channels, x_channels, falloffs, t_end, x_t_end, n_stop,

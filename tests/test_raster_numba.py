@@ -145,6 +145,22 @@ def test_gradients_match_torch_float64(extra):
     torch.testing.assert_close(out.means2d.grad, ref.means2d.grad, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.parametrize("seed", [5, 41])
+def test_float64_gradients_agree_to_rounding(seed):
+    """The backward (compiled with fast-math: its float64 sums reordered and contracted) stays within
+    rounding of the reference: every gradient within 1e-12 of its own largest entry (measured ~1e-15)."""
+    g, cam = scene(n=250, width=37, height=26, seed=seed, dtype=torch.float64)
+    g_ref, ref = render(g, cam, "torch")
+    g_out, out = render(g, cam, "numba")
+    random_loss(ref).backward()
+    random_loss(out).backward()
+    for name in PARAMS:
+        expect, got = getattr(g_ref, name).grad, getattr(g_out, name).grad
+        scale = float(expect.abs().max())
+        assert scale > 0, name
+        assert float((got - expect).abs().max()) <= 1e-12 * scale, name
+
+
 def test_gradients_match_torch_float32():
     """The production dtype: equal up to float32 rounding, measured against each gradient's scale."""
     g, cam = scene(n=250, width=37, height=26, seed=6)

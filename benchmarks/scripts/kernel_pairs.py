@@ -96,6 +96,13 @@ def forward_backward(module, args: tuple, kwargs: dict, upstream: list[torch.Ten
     return middle - start, end - middle, [o.detach() for o in outputs], grads
 
 
+def relative_difference(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Largest ``|a - b|`` over the largest ``|b|`` (0 for equal tensors, also all-zero ones)."""
+    scale = float(b.abs().max()) if b.numel() else 0.0
+    gap = float((a - b).abs().max()) if a.numel() else 0.0
+    return gap / scale if scale > 0 else gap
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True, help="a trained model (PLY)")
@@ -118,12 +125,13 @@ def main() -> None:
         for args, kwargs in calls:  # fixed upstream gradients per view (the bit-for-bit check below compiles both)
             outs = [o for o in current.composite(*args, **kwargs) if o is not None]
             upstream.append([torch.randn(o.shape, generator=generator, dtype=o.dtype) for o in outs])
-        identical = True
+        identical, worst = True, {"outputs": 0.0, "gradients": 0.0}
         for (args, kwargs), up in zip(calls, upstream):
             results = [forward_backward(m, args, kwargs, up)[2:] for m in modules.values()]
-            (outs_a, grads_a), (outs_b, grads_b) = results
-            identical &= all(torch.equal(a, b) for a, b in zip(outs_a, outs_b))
-            identical &= all((a is None and b is None) or torch.equal(a, b) for a, b in zip(grads_a, grads_b))
+            for kind, got, base in zip(worst, *results):
+                pairs = [(a, b) for a, b in zip(got, base) if a is not None or b is not None]
+                identical &= all(torch.equal(a, b) for a, b in pairs)
+                worst[kind] = max([worst[kind]] + [relative_difference(a, b) for a, b in pairs])
         names = list(modules)
         seconds = {(n, part): [] for n in names for part in ("forward", "backward")}
         ratios = {part: [] for part in ("forward", "backward")}
@@ -152,13 +160,14 @@ def main() -> None:
                 "width": int(calls[0][0][5]), "height": int(calls[0][0][6]),
                 "gaussians": int(calls[0][0][0].shape[0])}
     result = {"benchmark": "kernel_pairs", "settings": settings, "identical_outputs_and_gradients": bool(identical),
-              "rows": rows, "provenance": provenance(settings)}
+              "largest_difference_relative_to_scale": worst, "rows": rows, "provenance": provenance(settings)}
     write_json_atomic(opts.json, result)
     table = to_markdown(pd.DataFrame(rows))
     title = (f"# Numba compositing, current against `{opts.baseline}`, paired calls "
              f"({'two streams' if opts.change else 'one stream'})\n\n")
     text = (title + "Command: `python " + " ".join(sys.argv) + "`\n\n" + table + "\n\nOutputs and gradients "
-            + ("identical" if identical else "NOT identical") + " between the two codes.\n")
+            + ("identical" if identical else "NOT identical") + " between the two codes (largest difference, relative"
+            " to the largest entry of its tensor: outputs {outputs:.1e}, gradients {gradients:.1e}).\n".format(**worst))
     write_text_atomic(opts.json.with_suffix(".md"), text)
     print(text)
 

@@ -64,7 +64,10 @@ are computed in the inputs' dtype (float32 on the production path, float64 in gr
 kernels are compiled for both), the transmittance is accumulated in float64 and rounded to the
 dtype before the ``T >= 1e-4`` test -- which is what ``torch.cumprod`` does on the CPU -- so
 both backends include the same Gaussians in every pixel. Sums and all gradient arithmetic are in
-float64 and the results are cast back to the inputs' dtype.
+float64 and the results are cast back to the inputs' dtype. The forward is compiled without fast-math
+(its inclusion tests must see the reference's bits); the backward with it (``_JIT_BACKWARD``): its float64
+sums may be contracted and reordered, and its gradients stay within about 1e-15 of the exact order's
+(tested against the reference at 1e-12 of each gradient's scale).
 """
 
 from __future__ import annotations

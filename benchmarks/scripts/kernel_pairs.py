@@ -8,7 +8,7 @@ whose speed drifts by more than the change being measured (a 5% kernel change ag
 code, so REV must differ from it in that file alone), and times the two modules' compositing forward and
 backward on the same inputs, alternating their order call by call. Each call's time is compared with the
 other module's on the same view in the same round (paired ratios), and the outputs and gradients of the two
-are compared bit for bit.
+are compared bit for bit, with the largest difference relative to each tensor's largest entry where they differ.
 
 Usage (from the repository root, the benchmark alone on the machine)::
 

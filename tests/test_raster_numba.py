@@ -128,13 +128,19 @@ def test_empty_inputs():
     torch.testing.assert_close(rasterize(empty, cam, backend="numba").alpha, z(17, 21))
 
 
+def both_backends_gradients(seed, dtype, extra=True):
+    """The torch reference's and the numba backend's renders of one scene after the same random loss's backward:
+    ``(g_ref, ref), (g_out, out)``, the Gaussians (with their ``.grad``) and the outputs of each."""
+    g, cam = scene(n=250, width=37, height=26, seed=seed, dtype=dtype)
+    rendered = [render(g, cam, backend, extra) for backend in ("torch", "numba")]
+    for _, out in rendered:
+        random_loss(out).backward()
+    return rendered
+
+
 @pytest.mark.parametrize("extra", [True, False])
 def test_gradients_match_torch_float64(extra):
-    g, cam = scene(n=250, width=37, height=26, seed=5, dtype=torch.float64)
-    g_ref, ref = render(g, cam, "torch", extra)
-    g_out, out = render(g, cam, "numba", extra)
-    random_loss(ref).backward()
-    random_loss(out).backward()
+    (g_ref, ref), (g_out, out) = both_backends_gradients(5, torch.float64, extra)
     names = PARAMS if extra else PARAMS[:6]
     for name in names:
         expect, got = getattr(g_ref, name).grad, getattr(g_out, name).grad
@@ -149,11 +155,7 @@ def test_gradients_match_torch_float64(extra):
 def test_float64_gradients_agree_to_rounding(seed):
     """The backward (compiled with fast-math: its float64 sums reordered and contracted) stays within
     rounding of the reference: every gradient within 1e-12 of its own largest entry (measured ~1e-15)."""
-    g, cam = scene(n=250, width=37, height=26, seed=seed, dtype=torch.float64)
-    g_ref, ref = render(g, cam, "torch")
-    g_out, out = render(g, cam, "numba")
-    random_loss(ref).backward()
-    random_loss(out).backward()
+    (g_ref, _), (g_out, _) = both_backends_gradients(seed, torch.float64)
     for name in PARAMS:
         expect, got = getattr(g_ref, name).grad, getattr(g_out, name).grad
         scale = float(expect.abs().max())
@@ -163,11 +165,7 @@ def test_float64_gradients_agree_to_rounding(seed):
 
 def test_gradients_match_torch_float32():
     """The production dtype: equal up to float32 rounding, measured against each gradient's scale."""
-    g, cam = scene(n=250, width=37, height=26, seed=6)
-    g_ref, ref = render(g, cam, "torch")
-    g_out, out = render(g, cam, "numba")
-    random_loss(ref).backward()
-    random_loss(out).backward()
+    (g_ref, _), (g_out, _) = both_backends_gradients(6, torch.float32)
     for name in PARAMS:
         expect, got = getattr(g_ref, name).grad, getattr(g_out, name).grad
         scale = float(expect.abs().max())
